@@ -1,0 +1,1 @@
+"""freecloth preprocessing: a staged, content-addressed DAG from captures to Parquet point shards."""
