@@ -252,9 +252,7 @@ class StageContext:
         # fork keeps start-up cheap (no re-import of torch/anny per worker); workers are pure functions of their item.
         ctx = mp.get_context("fork")
         results: list[Any] = [None] * len(items)
-        with ProcessPoolExecutor(
-            self.workers, mp_context=ctx, initializer=initializer, initargs=initargs
-        ) as ex:
+        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=initializer, initargs=initargs) as ex:
             futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
             from concurrent.futures import as_completed
 
@@ -347,9 +345,7 @@ class Pipeline:
         results: dict[str, StageResult] = {}
         for ps in self.plan(subject, targets):
             inputs = {i: results[i].artifact for i in ps.stage.inputs}
-            results[ps.stage.name] = _run_one(
-                ps, subject, cache, inputs, ps.stage.name in forced, reporter, workers
-            )
+            results[ps.stage.name] = _run_one(ps, subject, cache, inputs, ps.stage.name in forced, reporter, workers)
             cache.set_ref(subject.id, ps.stage.name, ps.key)
         return results
 
@@ -422,10 +418,8 @@ def library_versions() -> dict[str, str]:
         "onnxruntime",
         "opencv-contrib-python-headless",
     ):
-        try:
+        with contextlib.suppress(PackageNotFoundError):
             out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            pass
     return out
 
 
@@ -472,9 +466,7 @@ def verify(artifact: Artifact) -> list[str]:
     man = artifact.manifest
     problems = []
     recorded = man.get("files", {})
-    actual = {p.relative_to(artifact.path).as_posix() for p in artifact.path.rglob("*") if p.is_file()} - {
-        MANIFEST
-    }
+    actual = {p.relative_to(artifact.path).as_posix() for p in artifact.path.rglob("*") if p.is_file()} - {MANIFEST}
     for rel, entry in recorded.items():
         p = artifact.path / rel
         if not p.is_file():
