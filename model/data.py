@@ -1,0 +1,158 @@
+"""Training data from the ``shards`` artifact: random access by frame and an iterable mode, both memory-mapped.
+
+Each item is a dict of numpy arrays that are zero-copy views of Arrow buffers (read-only); ``collate`` stacks a batch
+into torch tensors, which is the only copy made. File handles are opened lazily per process, so the datasets are safe
+to pickle into DataLoader workers (``num_workers > 0``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
+
+from pipeline.errors import ArtifactError
+from pipeline.io import load_npz
+from pipeline.shards import TABLES, check_schema
+
+COLUMNS = {
+    "body": ("xyz", "normal", "transform", "gt_label"),
+    "verts": ("xyz", "transform"),
+    "scan": ("xyz", "normal", "label"),
+}
+WIDTHS = {"xyz": (3,), "normal": (3,), "transform": (3, 4)}
+
+
+def _column_numpy(col: pa.ChunkedArray, name: str) -> np.ndarray:
+    """A column of one row group as numpy, zero-copy where the column has a single chunk."""
+    arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+    if name in WIDTHS:
+        flat = arr.flatten().to_numpy(zero_copy_only=True)
+        return flat.reshape(-1, *WIDTHS[name])
+    return arr.to_numpy(zero_copy_only=True)
+
+
+class ShardReader:
+    """Random access to the frames of one split of a ``shards`` artifact directory.
+
+    read(i) -> dict: frame (), pose (P,), body_xyz (N,3), body_normal (N,3), body_transform (N,3,4),
+    body_gt_label (N,), verts_xyz (V,3), verts_transform (V,3,4), scan_xyz (S,3), scan_normal (S,3), scan_label (S,).
+    """
+
+    def __init__(self, root: Path | str, split: str = "train", tables: Sequence[str] = TABLES):
+        self.root, self.split, self.tables = Path(root), split, tuple(tables)
+        fp = self.root / split / "frames.parquet"
+        check_schema(fp, "frames")
+        ft = pq.read_table(fp)
+        self.frame_ids = ft["frame"].to_numpy()
+        self.sequences = ft["sequence"].to_pylist()
+        self.poses = ft["pose"].combine_chunks().flatten().to_numpy().reshape(len(ft), -1)
+        self.shard = ft["shard"].to_numpy().astype(np.int64)
+        self.row_group = ft["row_group"].to_numpy().astype(np.int64)
+        for k in np.unique(self.shard):
+            for t in self.tables:
+                meta = check_schema(self._path(t, int(k)), t)
+                n_rg = int((self.shard == k).sum())
+                if meta.num_row_groups != n_rg:
+                    raise ArtifactError(f"{self._path(t, int(k))}: {meta.num_row_groups} row groups, index says {n_rg}")
+        self._files: dict[tuple[str, int], pq.ParquetFile] = {}
+        self._pid = -1
+
+    def _path(self, table: str, shard: int) -> Path:
+        return self.root / self.split / f"{table}-{shard:03d}.parquet"
+
+    def _file(self, table: str, shard: int) -> pq.ParquetFile:
+        if self._pid != os.getpid():  # fresh handles in each worker process
+            self._files, self._pid = {}, os.getpid()
+        key = (table, shard)
+        if key not in self._files:
+            self._files[key] = pq.ParquetFile(self._path(table, shard), memory_map=True)
+        return self._files[key]
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def read(self, i: int) -> dict[str, Any]:
+        k, g = int(self.shard[i]), int(self.row_group[i])
+        out: dict[str, Any] = {"frame": int(self.frame_ids[i]), "pose": self.poses[i]}
+        for t in self.tables:
+            path = self._path(t, k)
+            try:
+                tab = self._file(t, k).read_row_group(g, columns=list(COLUMNS[t]))
+            except (OSError, pa.ArrowInvalid) as e:
+                raise ArtifactError(f"{path}: unreadable row group {g} ({e})") from None
+            for c in COLUMNS[t]:
+                out[f"{t}_{c}"] = _column_numpy(tab[c], c)
+        return out
+
+    def __getstate__(self) -> dict[str, Any]:
+        st = self.__dict__.copy()
+        st["_files"], st["_pid"] = {}, -1
+        return st
+
+
+class FrameDataset(Dataset):
+    """Map-style dataset over a split (random access by index)."""
+
+    def __init__(self, root: Path | str, split: str = "train", tables: Sequence[str] = TABLES):
+        self.reader = ShardReader(root, split, tables)
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.reader.read(i)
+
+
+class FrameStream(IterableDataset):
+    """Iterable mode: a seeded shuffle per epoch, split across DataLoader workers without overlap."""
+
+    def __init__(
+        self, root: Path | str, split: str = "train", shuffle: bool = True, seed: int = 0, tables=TABLES
+    ) -> None:
+        self.reader = ShardReader(root, split, tables)
+        self.shuffle, self.seed, self.epoch = shuffle, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def order(self) -> np.ndarray:
+        n = len(self.reader)
+        if not self.shuffle:
+            return np.arange(n)
+        return np.random.default_rng((self.seed, self.epoch)).permutation(n)
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        order = self.order()
+        info = get_worker_info()
+        if info is not None:
+            order = order[info.id :: info.num_workers]
+        for i in order:
+            yield self.reader.read(int(i))
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    """Stack a batch: arrays -> (B, ...) tensors (float32 / int64 / uint8 kept), ints -> (B,) int64."""
+    out: dict[str, torch.Tensor] = {}
+    for k in items[0]:
+        v = items[0][k]
+        if isinstance(v, np.ndarray):
+            out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+        else:
+            out[k] = torch.tensor([it[k] for it in items])
+    return out
+
+
+def load_subject_constants(root: Path | str) -> dict[str, np.ndarray]:
+    """The per-subject arrays of the shards artifact (canonical body, body points, cut map, leg condition ids)."""
+    return load_npz(Path(root) / "subject.npz")

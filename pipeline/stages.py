@@ -1,0 +1,167 @@
+"""The preprocessing DAG: ``body -> frames -> render -> segment -> cutmap -> shards``.
+
+This module is deliberately light (pydantic only): planning and cache look-ups never import torch, trimesh or anny,
+so a fully cached ``freecloth preprocess subject`` finishes in well under a second. Each stage's run function lives in
+its own module and is imported only when the stage actually executes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict
+
+from .engine import Pipeline, Stage
+from .subject import (
+    BodySpec,
+    CutmapParams,
+    FramesSpec,
+    RenderParams,
+    ResynthSpec,
+    ShardParams,
+    Subject,
+)
+
+
+class _P(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BodyStageParams(_P):
+    source: Literal["demo", "resynth"]
+    body: BodySpec
+    resynth: ResynthSpec | None = None
+
+
+class FramesStageParams(_P):
+    source: Literal["demo", "resynth"]
+    garment: dict[str, Any]
+    frames: FramesSpec
+    resynth: ResynthSpec | None = None
+
+
+class SegmentStageParams(_P):
+    backend: Literal["geometric", "sam"]
+    sam_encoder_sha256: str | None = None
+    sam_decoder_sha256: str | None = None
+    sam_encoder: str | None = None
+    sam_decoder: str | None = None
+
+
+_SHA_CACHE: dict[tuple[str, int, int], str] = {}
+
+
+def _file_sha(p: Path) -> str:
+    st = p.stat()
+    k = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if k not in _SHA_CACHE:
+        h = hashlib.sha256()
+        with open(p, "rb") as f:
+            while b := f.read(1 << 22):
+                h.update(b)
+        _SHA_CACHE[k] = h.hexdigest()
+    return _SHA_CACHE[k]
+
+
+def segment_params(s: Subject) -> SegmentStageParams:
+    """The SAM files enter the key by content (sha256), so moving them does not invalidate the cache."""
+    seg = s.stages.segment
+    has_sam = seg.sam_encoder is not None and seg.sam_decoder is not None
+    backend = seg.backend if seg.backend != "auto" else ("sam" if has_sam else "geometric")
+    if backend == "geometric":
+        return SegmentStageParams(backend="geometric")
+    if not has_sam:
+        from .errors import ManifestError
+
+        raise ManifestError(f"{s.id}: stages.segment: backend 'sam' needs sam_encoder and sam_decoder")
+    assert seg.sam_encoder is not None and seg.sam_decoder is not None
+    return SegmentStageParams(
+        backend="sam",
+        sam_encoder=str(seg.sam_encoder),
+        sam_decoder=str(seg.sam_decoder),
+        sam_encoder_sha256=_file_sha(seg.sam_encoder),
+        sam_decoder_sha256=_file_sha(seg.sam_decoder),
+    )
+
+
+def _body_params(s: Subject) -> BodyStageParams:
+    return BodyStageParams(source=s.source, body=s.body, resynth=s.resynth)
+
+
+def _frames_params(s: Subject) -> FramesStageParams:
+    garment = s.garment_spec().model_dump(mode="json") if s.source == "demo" else {}
+    return FramesStageParams(source=s.source, garment=garment, frames=s.frames, resynth=s.resynth)
+
+
+def _render_params(s: Subject) -> RenderParams:
+    return s.stages.render
+
+
+def _cutmap_params(s: Subject) -> CutmapParams:
+    return s.stages.cutmap
+
+
+def _shard_params(s: Subject) -> ShardParams:
+    return s.stages.shards
+
+
+STAGES = (
+    Stage(
+        "body",
+        "1",
+        (),
+        _body_params,
+        "pipeline.stage_runs:run_body",
+        outputs=("body.npz",),
+        description="canonical body, UV body points, part labels",
+    ),
+    Stage(
+        "frames",
+        "1",
+        ("body",),
+        _frames_params,
+        "pipeline.stage_runs:run_frames",
+        outputs=("index.json", "frames/*.npz"),
+        description="posed bodies, LBS transforms, GT scans",
+    ),
+    Stage(
+        "render",
+        "1",
+        ("frames",),
+        _render_params,
+        "pipeline.stage_runs:run_render",
+        outputs=("views.npz", "front.png", "back.png"),
+        description="front/back normal maps of the near-canonical frame",
+    ),
+    Stage(
+        "segment",
+        "1",
+        ("body", "frames", "render"),
+        segment_params,
+        "pipeline.stage_runs:run_segment",
+        outputs=("masks.npz",),
+        description="loose-garment masks per view",
+    ),
+    Stage(
+        "cutmap",
+        "1",
+        ("body", "frames", "render", "segment"),
+        _cutmap_params,
+        "pipeline.stage_runs:run_cutmap",
+        outputs=("cutmap.npz",),
+        description="clothing-cut map: unclothed / deformed / generated per body point",
+    ),
+    Stage(
+        "shards",
+        "1",
+        ("body", "frames", "cutmap"),
+        _shard_params,
+        "pipeline.stage_runs:run_shards",
+        outputs=("train/*.parquet", "subject.npz"),
+        description="Parquet point shards per split",
+    ),
+)
+
+PIPELINE = Pipeline(STAGES)
