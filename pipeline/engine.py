@@ -101,7 +101,7 @@ class Artifact:
 
 
 class Cache:
-    """The on-disk cache: ``artifacts/<stage>/<key>/``, ``refs/<subject>/<stage>`` (latest key), ``locks/``, ``tmp/``."""
+    """On-disk cache: ``artifacts/<stage>/<key>/``, ``refs/<subject>/<stage>`` (latest key), ``locks/``, ``tmp/``."""
 
     def __init__(self, root: Path | str):
         self.root = Path(root).expanduser()

@@ -1,4 +1,4 @@
-"""``freecloth inspect``: what is cached, one artifact's manifest, Parquet schema and row counts, PNG sizes, --verify."""
+"""``freecloth inspect``: what is cached, an artifact's manifest, Parquet schema and row counts, PNG sizes, --verify."""
 
 from __future__ import annotations
 
@@ -133,7 +133,8 @@ def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out:
             f"at {m.get('created_at')}"
         )
         console.print(f"params: {json.dumps(m.get('params'), sort_keys=True)}")
-        console.print(f"inputs: {', '.join(f'{n}={v['key'][:12]}' for n, v in m.get('inputs', {}).items()) or '-'}")
+        ins = ", ".join(f"{n}={v['key'][:12]}" for n, v in m.get("inputs", {}).items()) or "-"
+        console.print(f"inputs: {ins}")
         if m.get("stats"):
             console.print(f"stats: {json.dumps(m['stats'], sort_keys=True)}")
         for rel, pq_info in info["parquet"].items():

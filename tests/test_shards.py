@@ -134,7 +134,7 @@ def test_old_schema_says_what_to_rerun(shard_root: Path, tmp_path: Path) -> None
 
 
 def test_missing_split_file(tmp_path: Path) -> None:
-    with pytest.raises(ArtifactError, match="frames.parquet: shard missing"):
+    with pytest.raises(ArtifactError, match=r"frames\.parquet: shard missing"):
         ShardReader(tmp_path, "test")
 
 
