@@ -254,28 +254,12 @@ def main() -> None:
 
     t0 = time.perf_counter()
     try:
-        app(standalone_mode=False)
+        app()  # standalone: typer turns usage errors into exit 2 and typer.Exit into its code
     except FreeclothError as e:
         if STATE.debug:
             raise
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        sys.exit(130)
-    except typer.Exit as e:
-        sys.exit(e.exit_code)
-    except Exception as e:  # click usage errors and aborts
-        import click
-
-        if isinstance(e, click.exceptions.UsageError):
-            e.show()
-            sys.exit(2)
-        if isinstance(e, click.exceptions.Abort):
-            sys.exit(1)
-        if isinstance(e, click.exceptions.Exit):
-            sys.exit(e.exit_code)
-        raise
     finally:
         if STATE.verbosity > 0:
             print(f"[{time.perf_counter() - t0:.2f} s]", file=sys.stderr)

@@ -8,7 +8,7 @@ to pickle into DataLoader workers (``num_workers > 0``).
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +20,16 @@ from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
 from pipeline.errors import ArtifactError
 from pipeline.io import load_npz
-from pipeline.shards import TABLES, check_schema
+from pipeline.shards import check_schema
 
+# Everything a shard holds; TRAIN_COLUMNS is what the model needs per frame (body-point transforms and positions are
+# barycentric blends of the vertex ones, computed on the training device instead of read).
 COLUMNS = {
     "body": ("xyz", "normal", "transform", "gt_label"),
     "verts": ("xyz", "transform"),
     "scan": ("xyz", "normal", "label"),
 }
+TRAIN_COLUMNS = {"verts": ("xyz", "transform"), "scan": ("xyz", "normal")}
 WIDTHS = {"xyz": (3,), "normal": (3,), "transform": (3, 4)}
 
 
@@ -46,8 +49,16 @@ class ShardReader:
     body_gt_label (N,), verts_xyz (V,3), verts_transform (V,3,4), scan_xyz (S,3), scan_normal (S,3), scan_label (S,).
     """
 
-    def __init__(self, root: Path | str, split: str = "train", tables: Sequence[str] = TABLES):
-        self.root, self.split, self.tables = Path(root), split, tuple(tables)
+    def __init__(
+        self, root: Path | str, split: str = "train", columns: Mapping[str, Sequence[str]] | None = None
+    ) -> None:
+        """columns: table -> the columns to read (default: all of COLUMNS); reading fewer is proportionally faster."""
+        self.root, self.split = Path(root), split
+        self.columns = {t: tuple(c) for t, c in (columns if columns is not None else COLUMNS).items()}
+        bad = [f"{t}.{c}" for t, cs in self.columns.items() for c in cs if t not in COLUMNS or c not in COLUMNS[t]]
+        if bad:
+            raise ValueError(f"unknown shard column(s): {', '.join(bad)}")
+        self.tables = tuple(self.columns)
         fp = self.root / split / "frames.parquet"
         check_schema(fp, "frames")
         ft = pq.read_table(fp)
@@ -85,10 +96,10 @@ class ShardReader:
         for t in self.tables:
             path = self._path(t, k)
             try:
-                tab = self._file(t, k).read_row_group(g, columns=list(COLUMNS[t]))
+                tab = self._file(t, k).read_row_group(g, columns=list(self.columns[t]))
             except (OSError, pa.ArrowInvalid) as e:
                 raise ArtifactError(f"{path}: unreadable row group {g} ({e})") from None
-            for c in COLUMNS[t]:
+            for c in self.columns[t]:
                 out[f"{t}_{c}"] = _column_numpy(tab[c], c)
         return out
 
@@ -101,8 +112,8 @@ class ShardReader:
 class FrameDataset(Dataset):
     """Map-style dataset over a split (random access by index)."""
 
-    def __init__(self, root: Path | str, split: str = "train", tables: Sequence[str] = TABLES):
-        self.reader = ShardReader(root, split, tables)
+    def __init__(self, root: Path | str, split: str = "train", columns: Mapping[str, Sequence[str]] | None = None):
+        self.reader = ShardReader(root, split, columns)
 
     def __len__(self) -> int:
         return len(self.reader)
@@ -115,9 +126,14 @@ class FrameStream(IterableDataset):
     """Iterable mode: a seeded shuffle per epoch, split across DataLoader workers without overlap."""
 
     def __init__(
-        self, root: Path | str, split: str = "train", shuffle: bool = True, seed: int = 0, tables=TABLES
+        self,
+        root: Path | str,
+        split: str = "train",
+        shuffle: bool = True,
+        seed: int = 0,
+        columns: Mapping[str, Sequence[str]] | None = None,
     ) -> None:
-        self.reader = ShardReader(root, split, tables)
+        self.reader = ShardReader(root, split, columns)
         self.shuffle, self.seed, self.epoch = shuffle, seed, 0
 
     def set_epoch(self, epoch: int) -> None:
