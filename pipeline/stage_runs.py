@@ -43,7 +43,7 @@ def run_body(ctx: StageContext) -> dict[str, Any]:
         "vertices": len(arrays["canonical_vertices"]),
         "faces": len(arrays["faces"]),
         "body_points": len(arrays["bp_face"]),
-        "faces_with_points": int(len(np.unique(arrays["bp_face"]))),
+        "faces_with_points": len(np.unique(arrays["bp_face"])),
     }
 
 
@@ -67,6 +67,180 @@ def frames_index(art: Artifact) -> dict[str, Any]:
 
 def load_frame(art: Artifact, frame_id: int) -> dict[str, np.ndarray]:
     return load_npz(frame_path(art.path, frame_id))
+
+
+# One model per process: the parent builds it before the pool forks, so workers inherit it instead of rebuilding.
+_WORKER: dict[str, Any] = {}
+
+
+def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, dict[str, np.ndarray]]:
+    from .scan import build_frame
+
+    fid, pose, seed = job
+    w = _WORKER
+    return fid, build_frame(w["model"], w["body"], pose, w["garment"], w["n_scan"], seed)
+
+
+def run_frames(ctx: StageContext) -> dict[str, Any]:
+    from .garments import GarmentSpec
+    from .poses import canonical_distance, sequence_poses
+
+    p = ctx.params
+    if p.source != "demo":
+        return _run_frames_resynth(ctx)
+    body = load_body(ctx.inputs["body"])
+    model = body_model_for(ctx.subject, ctx.cache.root)
+    garment = GarmentSpec.model_validate(p.garment)
+    records, jobs = [], []
+    fid = 0
+    for seq in p.frames.sequences:
+        poses = sequence_poses(model, seq, garment)
+        for k, pose in enumerate(poses):
+            records.append(
+                {
+                    "id": fid,
+                    "sequence": seq.name,
+                    "index": k,
+                    "split": seq.split,
+                    "canonical_distance": round(canonical_distance(pose), 6),
+                }
+            )
+            # per-frame seed from (subject seed, frame id): independent of worker scheduling
+            jobs.append((fid, pose, int(np.random.SeedSequence([p.frames.seed, fid]).generate_state(1)[0])))
+            fid += 1
+    _WORKER.update(model=model, body=body, garment=garment, n_scan=p.frames.scan_points)
+    (ctx.out_dir / "frames").mkdir()
+    clearances = {}
+    sheet_frames = {}
+    sheet_ids = set(np.linspace(0, len(jobs) - 1, min(8, len(jobs))).round().astype(int).tolist())
+    try:
+        for fid_, arrays in ctx.map(_frame_job, jobs):
+            save_npz(frame_path(ctx.out_dir, fid_), **arrays)
+            clearances[fid_] = float(arrays["clearance"][0])
+            if fid_ in sheet_ids:
+                sheet_frames[fid_] = {k: arrays[k] for k in ("scan_vertices", "scan_faces", "scan_face_label")}
+    finally:
+        _WORKER.clear()
+    train = [r for r in records if r["split"] == "train"] or records
+    canonical = min(train, key=lambda r: (r["canonical_distance"], r["id"]))["id"]
+    for r in records:
+        r["clearance"] = round(clearances[r["id"]], 6)
+    write_json(ctx.out_dir / "index.json", {"frames": records, "canonical_frame": canonical, "source": "demo"})
+    from .scan import frames_contact_sheet
+
+    save_png(ctx.out_dir / "contact.png", frames_contact_sheet([sheet_frames[i] for i in sorted(sheet_frames)]))
+    return {
+        "frames": len(records),
+        "splits": {s: sum(r["split"] == s for r in records) for s in ("train", "test")},
+        "canonical_frame": canonical,
+        "min_clearance_m": round(min(clearances.values()), 6),
+    }
+
+
+def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
+    from .errors import FreeclothError
+
+    raise FreeclothError(f"{ctx.subject.id}: the 'resynth' frames source is not wired yet")
+
+
+# ----------------------------------------------------------------------------------------------------------- render
+
+
+def canonical_frame(frames_art: Artifact) -> tuple[int, dict[str, np.ndarray]]:
+    fid = int(frames_index(frames_art)["canonical_frame"])
+    return fid, load_frame(frames_art, fid)
+
+
+def run_render(ctx: StageContext) -> dict[str, Any]:
+    from .render import render_views, view_image, views_to_arrays
+
+    p = ctx.params
+    fid, frame = canonical_frame(ctx.inputs["frames"])
+    views = render_views(frame["scan_vertices"], frame["scan_faces"], resolution=p.resolution, margin=p.margin)
+    save_npz(ctx.out_dir / "views.npz", **views_to_arrays(views))
+    imgs = {name: view_image(v) for name, v in views.items()}
+    for name, img in imgs.items():
+        save_png(ctx.out_dir / f"{name}.png", img)
+    save_png(ctx.out_dir / "views.png", np.concatenate([imgs[n] for n in ("front", "back") if n in imgs], axis=1))
+    return {"frame": fid, "resolution": p.resolution, "hit_pixels": {n: int(v["hit"].sum()) for n, v in views.items()}}
+
+
+def load_views(art: Artifact) -> dict[str, dict[str, Any]]:
+    from .render import views_from_arrays
+
+    path = art.file("views.npz")
+    return views_from_arrays(load_npz(path), source=str(path))
+
+
+# ---------------------------------------------------------------------------------------------------------- segment
+
+
+def run_segment(ctx: StageContext) -> dict[str, Any]:
+    from .segment import GeometricParams, SamParams, gt_loose_masks, make_segmenter, mask_iou, masks_to_arrays
+
+    p = ctx.params
+    body = load_body(ctx.inputs["body"])
+    fid, frame = canonical_frame(ctx.inputs["frames"])
+    views = load_views(ctx.inputs["render"])
+    seg = make_segmenter(
+        p.backend,
+        p.sam_encoder,
+        p.sam_decoder,
+        GeometricParams.model_validate(p.geometric),
+        SamParams.model_validate(p.sam) if p.sam is not None else None,
+    )
+    masks = seg.segment(views, frame, body)
+    save_npz(ctx.out_dir / "masks.npz", **masks_to_arrays(masks))
+    save_png(ctx.out_dir / "masks.png", np.concatenate([_mask_overlay(views[n], masks[n]) for n in masks], axis=1))
+    stats: dict[str, Any] = {
+        "backend": seg.name,
+        "frame": fid,
+        "loose_pixels": {n: int(m.sum()) for n, m in masks.items()},
+    }
+    if np.all(frame["scan_face_label"] != 255):  # demo ground truth exists: score the masks (never used to make them)
+        gt = gt_loose_masks(views, frame["scan_face_label"])
+        stats["mask_iou"] = {n: round(mask_iou(masks[n], gt[n]), 4) for n in masks}
+    return stats
+
+
+def _mask_overlay(view: dict[str, Any], mask: np.ndarray) -> np.ndarray:
+    from .render import view_image
+
+    img = view_image(view).astype(np.float32)
+    tint = np.array([70, 180, 80], np.float32)
+    img[mask] = 0.45 * img[mask] + 0.55 * tint
+    return img.astype(np.uint8)
+
+
+def load_masks(art: Artifact) -> dict[str, np.ndarray]:
+    from .segment import masks_from_arrays
+
+    path = art.file("masks.npz")
+    return masks_from_arrays(load_npz(path), source=str(path))
+
+
+# ----------------------------------------------------------------------------------------------------------- cutmap
+
+
+def run_cutmap(ctx: StageContext) -> dict[str, Any]:
+    from .cutmap import CutmapParams, compute_cutmap, cutmap_accuracy, cutmap_arrays, cutmap_viz
+
+    body = load_body(ctx.inputs["body"])
+    fid, frame = canonical_frame(ctx.inputs["frames"])
+    views = load_views(ctx.inputs["render"])
+    masks = load_masks(ctx.inputs["segment"])
+    result = compute_cutmap(views, masks, frame, body, CutmapParams.model_validate(ctx.params.cutmap))
+    save_npz(ctx.out_dir / "cutmap.npz", **cutmap_arrays(result))
+    labels = result["labels"]
+    stats: dict[str, Any] = {"frame": fid, "counts": {str(k): int((labels == k).sum()) for k in (0, 1, 2)}}
+    gt = frame["bp_gt_label"]
+    if np.all(gt != 255):
+        stats["accuracy"] = {k: round(float(v), 4) for k, v in cutmap_accuracy(labels, gt).items()}
+    title = f"{ctx.subject.id}  frame {fid}  " + (
+        f"IoU generated {stats['accuracy']['iou_generated']:.3f}" if "accuracy" in stats else ""
+    )
+    save_png(ctx.out_dir / "cutmap.png", cutmap_viz(views, masks, result, body, frame["posed_vertices"], title=title))
+    return stats
 
 
 # ----------------------------------------------------------------------------------------------------------- shards

@@ -14,15 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict
 
 from .engine import Pipeline, Stage
-from .subject import (
-    BodySpec,
-    CutmapParams,
-    FramesSpec,
-    RenderParams,
-    ResynthSpec,
-    ShardParams,
-    Subject,
-)
+from .subject import BodySpec, FramesSpec, RenderParams, ResynthSpec, ShardParams, Subject
 
 
 class _P(BaseModel):
@@ -44,6 +36,8 @@ class FramesStageParams(_P):
 
 class SegmentStageParams(_P):
     backend: Literal["geometric", "sam"]
+    geometric: dict[str, Any]
+    sam: dict[str, Any] | None = None
     sam_encoder_sha256: str | None = None
     sam_decoder_sha256: str | None = None
     sam_encoder: str | None = None
@@ -70,8 +64,10 @@ def segment_params(s: Subject) -> SegmentStageParams:
     seg = s.stages.segment
     has_sam = seg.sam_encoder is not None and seg.sam_decoder is not None
     backend = seg.backend if seg.backend != "auto" else ("sam" if has_sam else "geometric")
+    models = s.stage_models()
+    geometric = models["stages.segment.geometric"].model_dump(mode="json")
     if backend == "geometric":
-        return SegmentStageParams(backend="geometric")
+        return SegmentStageParams(backend="geometric", geometric=geometric)
     if not has_sam:
         from .errors import ManifestError
 
@@ -79,6 +75,8 @@ def segment_params(s: Subject) -> SegmentStageParams:
     assert seg.sam_encoder is not None and seg.sam_decoder is not None
     return SegmentStageParams(
         backend="sam",
+        geometric=geometric,
+        sam=models["stages.segment.sam"].model_dump(mode="json"),
         sam_encoder=str(seg.sam_encoder),
         sam_decoder=str(seg.sam_decoder),
         sam_encoder_sha256=_file_sha(seg.sam_encoder),
@@ -99,8 +97,12 @@ def _render_params(s: Subject) -> RenderParams:
     return s.stages.render
 
 
-def _cutmap_params(s: Subject) -> CutmapParams:
-    return s.stages.cutmap
+class CutmapStageParams(_P):
+    cutmap: dict[str, Any]
+
+
+def _cutmap_params(s: Subject) -> CutmapStageParams:
+    return CutmapStageParams(cutmap=s.stage_models()["stages.cutmap"].model_dump(mode="json"))
 
 
 def _shard_params(s: Subject) -> ShardParams:

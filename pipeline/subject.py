@@ -68,10 +68,8 @@ class SegmentParams(Strict):
     backend: Literal["auto", "geometric", "sam"] = "auto"
     sam_encoder: Path | None = None
     sam_decoder: Path | None = None
-
-
-class CutmapParams(Strict):
-    closing: bool = True
+    geometric: dict[str, Any] = Field(default_factory=dict)  # pipeline.segment.GeometricParams overrides
+    sam: dict[str, Any] = Field(default_factory=dict)  # pipeline.segment.SamParams overrides
 
 
 class ShardParams(Strict):
@@ -82,7 +80,7 @@ class ShardParams(Strict):
 class StageParams(Strict):
     render: RenderParams = RenderParams()
     segment: SegmentParams = SegmentParams()
-    cutmap: CutmapParams = CutmapParams()
+    cutmap: dict[str, Any] = Field(default_factory=dict)  # pipeline.cutmap.CutmapParams overrides
     shards: ShardParams = ShardParams()
 
 
@@ -106,10 +104,32 @@ class Subject(Strict):
     @model_validator(mode="after")
     def _check(self) -> Subject:
         if self.source == "resynth" and self.resynth is None:
-            raise ValueError("source 'resynth' needs a 'resynth' section")
+            raise ValueError("resynth: required when source is 'resynth'")
         if self.source == "demo":
             self.garment_spec()  # validates the garment section
+        self.stage_models()  # validates the per-stage parameter sections
         return self
+
+    def stage_models(self) -> dict[str, BaseModel]:
+        """The stage-module parameter models built from the manifest's dict sections (validated there, lazily
+        imported so that loading a manifest stays cheap)."""
+        from .cutmap import CutmapParams
+        from .segment import GeometricParams, SamParams
+
+        out: dict[str, BaseModel] = {}
+        for name, cls, data in (
+            ("stages.cutmap", CutmapParams, self.stages.cutmap),
+            ("stages.segment.geometric", GeometricParams, self.stages.segment.geometric),
+            ("stages.segment.sam", SamParams, self.stages.segment.sam),
+        ):
+            try:
+                out[name] = cls.model_validate(data)
+            except ValidationError as e:
+                err = e.errors()[0]
+                loc = ".".join(str(x) for x in err["loc"])
+                msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+                raise ValueError(f"{name}.{loc}: {msg}") from None
+        return out
 
     def garment_spec(self) -> Any:
         """The validated ``pipeline.garments.GarmentSpec`` (preset of ``garment.type`` overridden by the rest)."""
@@ -118,10 +138,18 @@ class Subject(Strict):
         g = dict(self.garment)
         kind = g.pop("type", None)
         if kind is None:
-            raise ValueError("garment.type is required for demo subjects")
-        base = GarmentSpec.preset(kind).model_dump()
+            raise ValueError("garment.type: required for demo subjects")
+        try:
+            base = GarmentSpec.preset(kind).model_dump()
+        except ValueError as e:
+            raise ValueError(f"garment.type: {e}") from None
         base.update(g)
-        return GarmentSpec.model_validate(base)
+        try:
+            return GarmentSpec.model_validate(base)
+        except ValidationError as e:
+            err = e.errors()[0]
+            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            raise ValueError(f"garment.{'.'.join(str(x) for x in err['loc'])}: {msg}") from None
 
     def splits(self) -> dict[str, int]:
         out = {"train": 0, "test": 0}
@@ -132,6 +160,8 @@ class Subject(Strict):
 
 def _format_error(path: Path, err: ValidationError) -> str:
     e = err.errors()[0]
+    if e["type"] == "value_error" and not e["loc"]:  # our model validators say "<field>: <problem>" themselves
+        return f"{path}: {e['msg'].removeprefix('Value error, ')}"
     loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
     msg = e["msg"]
     if e["type"] == "extra_forbidden":
@@ -157,8 +187,6 @@ def load_subject(path: Path) -> Subject:
         subj = Subject.model_validate(data)
     except ValidationError as e:
         raise ManifestError(_format_error(path, e)) from None
-    except ValueError as e:  # from garment_spec during validation
-        raise ManifestError(f"{path}: garment: {e}") from None
     if subj.id != path.stem:
         raise ManifestError(f"{path}: id: '{subj.id}' must match the file name '{path.stem}'")
     _check_files(path, subj)

@@ -40,7 +40,18 @@ def test_demo_manifests_are_valid() -> None:
         (lambda t: t.replace("kind: walk", "kind: moonwalk"), "frames.sequences.1.kind"),
         (lambda t: t.replace("frames: 36", "frames: -3"), "frames.sequences.1.frames"),
         (lambda t: t.replace("resolution: 1024", "resolution: big"), "stages.render.resolution"),
-        (lambda t: t.replace("type: skirt", "type: cape"), "garment"),
+        (lambda t: t.replace("type: skirt", "type: cape"), "garment.type: unknown garment type"),
+        (lambda t: t.replace("type: skirt", "type: skirt\n  flare: 9"), "garment.flare"),
+        (
+            lambda t: t.replace("segment: {backend: auto}", "segment: {geometric: {seed_distance: -1}}"),
+            "stages.segment.geometric.seed_distance",
+        ),
+        (
+            lambda t: t.replace(
+                "shards: {frames_per_shard: 32}", "shards: {frames_per_shard: 32}\n  cutmap: {colsing: true}"
+            ),
+            "stages.cutmap.colsing: unknown key",
+        ),
         (
             lambda t: t.replace("segment: {backend: auto}", "segment: {sam_encoder: /no/such.onnx}"),
             "stages.segment.sam_encoder: file not found",
