@@ -277,7 +277,7 @@ def run_shards(ctx: StageContext) -> dict[str, Any]:
 
     def arrays_of(rec: dict[str, Any]) -> dict[str, np.ndarray]:
         f = load_frame(frames_art, rec["id"])
-        t = point_transforms(f["vertex_transforms"], faces, bp)
+        t = point_transforms(f["vertex_transforms"], faces, bp, canonical_vertices=body["canonical_vertices"])
         verts = f["posed_vertices"]
         xyz = np.einsum("nij,nj->ni", t[:, :3, :3], body["bp_canonical"]) + t[:, :3, 3]
         return {

@@ -1,0 +1,107 @@
+"""UV-raster body points: one point per valid pixel, inside its face; interpolation, transforms and images."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.anny_body import AnnyBody
+from pipeline.bodypoints import (
+    BodyPoints,
+    interpolate,
+    pixel_centers_uv,
+    point_normals,
+    point_transforms,
+    rasterize_uv,
+    sample_uv_image,
+    uv_image,
+)
+from pipeline.geometry import apply_transforms, face_normals
+
+
+def _square_uvs() -> np.ndarray:
+    """Two triangles tiling the unit uv square, sharing the diagonal."""
+    return np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], np.float32)
+
+
+def test_raster_of_a_full_square_covers_every_pixel_once() -> None:
+    bp = rasterize_uv(_square_uvs(), 8)
+    assert len(bp) == 64 and bp.resolution == 8
+    assert len({(r, c) for r, c in bp.pixel}) == 64
+    # pixel-major order, and diagonal pixel centres (ties) go to the lowest face id
+    np.testing.assert_array_equal(bp.pixel[:, 0] * 8 + bp.pixel[:, 1], np.arange(64))
+    diag = np.isclose(bp.bary.min(axis=1), 0.0) & (bp.pixel[:, 0] + bp.pixel[:, 1] == 7)
+    assert diag.sum() == 8 and np.all(bp.face[diag] == 0)
+    assert bp.face.dtype == np.int32 and bp.bary.dtype == np.float32 and bp.pixel.dtype == np.int32
+
+
+def test_raster_counts_pixel_centres_inside_a_triangle() -> None:
+    uv = np.array([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]], np.float32)  # lower-left half
+    res = 16
+    bp = rasterize_uv(uv, res)
+    cu = pixel_centers_uv(np.stack(np.divmod(np.arange(res * res), res), axis=1), res)
+    expected = int(((cu[:, 0] + cu[:, 1]) <= 1.0 + 1e-12).sum())
+    assert len(bp) == expected
+    assert rasterize_uv(np.zeros((1, 3, 2), np.float32), res).face.size == 0  # degenerate: no pixels
+
+
+def test_anny_body_points(body_model: AnnyBody, body_points: BodyPoints) -> None:
+    bp = body_points
+    n_d = len(bp)
+    print(f"\nN_d (anny, 256^2) = {n_d} over {np.unique(bp.face).size} of {len(body_model.faces)} faces")
+    assert 30000 < n_d < 65536
+    assert bp.face.min() >= 0 and bp.face.max() < len(body_model.faces)
+    assert bp.bary.min() >= 0.0
+    np.testing.assert_allclose(bp.bary.sum(axis=1), 1.0, atol=1e-6)
+    flat = bp.pixel[:, 0] * 256 + bp.pixel[:, 1]
+    assert np.all(np.diff(flat) > 0)  # one point per pixel, pixel-major
+    # every valid pixel's point lies inside its face, at the pixel centre in uv
+    uv_pt = np.einsum("nk,nkd->nd", bp.bary.astype(np.float64), body_model.corner_uvs[bp.face].astype(np.float64))
+    np.testing.assert_allclose(uv_pt, pixel_centers_uv(bp.pixel, 256), atol=2e-6)
+    again = rasterize_uv(body_model.corner_uvs, 256)
+    for a, b in ((again.face, bp.face), (again.bary, bp.bary), (again.pixel, bp.pixel)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_pixel_point_round_trip(body_model: AnnyBody, body_points: BodyPoints) -> None:
+    bp = body_points
+    idx = bp.index_image()
+    np.testing.assert_array_equal(idx[bp.pixel[:, 0], bp.pixel[:, 1]], np.arange(len(bp)))
+    assert (idx >= 0).sum() == len(bp)
+    canon = interpolate(body_model.canonical_vertices, body_model.faces, bp)
+    img = uv_image(canon, bp, fill=np.nan)
+    assert img.shape == (256, 256, 3) and np.isnan(img[idx < 0]).all()
+    np.testing.assert_array_equal(sample_uv_image(img, bp), canon)
+    np.testing.assert_array_equal(sample_uv_image(bp.face_image(), bp), bp.face)
+
+
+def test_points_lie_on_their_faces_with_outward_normals(body_model: AnnyBody, body_points: BodyPoints) -> None:
+    v, f, bp = body_model.canonical_vertices, body_model.faces, body_points
+    p = interpolate(v, f, bp)
+    fn = face_normals(v, f)[bp.face]
+    off_plane = np.einsum("ij,ij->i", p - v[f[bp.face, 0]], fn)
+    assert np.abs(off_plane).max() < 1e-6
+    n = point_normals(v, f, bp)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    assert (np.einsum("ij,ij->i", n, fn) > 0).mean() > 0.999
+
+
+def test_point_transforms_reproduce_posed_body_points(body_model: AnnyBody, body_points: BodyPoints) -> None:
+    b, bp = body_model, body_points
+    canon = interpolate(b.canonical_vertices, b.faces, bp)
+    rng = np.random.default_rng(12)
+    poses = (rng.normal(size=(4, b.pose_dim)) * 0.3).astype(np.float32)
+    poses[:, -3:] = rng.normal(size=(4, 3)) * 0.2
+    posed = b.pose_batch(poses)
+    worst = 0.0
+    for k in range(len(poses)):
+        target = interpolate(posed.vertices[k], b.faces, bp)
+        t = point_transforms(posed.transforms[k], b.faces, bp, b.canonical_vertices)
+        assert t.shape == (len(bp), 4, 4) and t.dtype == np.float32
+        err = np.linalg.norm(apply_transforms(t, canon) - target, axis=1).max()
+        worst = max(worst, float(err))
+        # the rotation part is the plain barycentric blend; only the translation is corrected (second order)
+        plain = point_transforms(posed.transforms[k], b.faces, bp)
+        np.testing.assert_array_equal(plain[:, :3, :3], t[:, :3, :3])
+        assert np.abs(plain[:, :3, 3] - t[:, :3, 3]).max() < 0.02
+    print(f"\nT_i round trip on body points: max error {worst:.2e} m")
+    assert worst < 1e-4
