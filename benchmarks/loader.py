@@ -1,49 +1,36 @@
-"""Loader benchmark: our Parquet shards vs the official layout (one npz per frame, np.load per item).
+"""Loader benchmark: our Parquet shards vs the official FreeCloth/POP layout (one npz per frame, np.load per item).
 
-Same frames, same arrays, both warm in the page cache. Prints frames/s, MB/s, time to first batch and the ratios.
-Run: .venv/bin/python benchmarks/loader.py [--frames 64] [--real SHARDS_ARTIFACT_DIR]
+Both read the same frames of a demo subject's `shards` artifact (built first if missing), both warm in the page cache.
+The npz baseline holds what a ReSynth frame file holds (body_verts, vtransf, scan_pc, scan_n, posmap256, posmap128)
+and its dataset converts every array to a torch tensor per item, as the official loader does; ours reads only the
+columns the model needs (TRAIN_COLUMNS) or everything (ALL), optionally with the per-worker decoded-frame cache
+(steady state over epochs: the first epoch decodes, later ones do not).
+Prints frames/s, MB/s, time to first batch and ratios.
+
+Run: .venv/bin/python benchmarks/loader.py [--subject demo-skirt] [--epochs 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, IterableDataset
 
-from model.data import FrameDataset, FrameStream, collate
-from pipeline.shards import write_split
-
-# sizes of an anny demo subject: body points, vertices, scan points
-N, V, S, P = 45_000, 13_348, 40_000, 315
-
-
-def synth_frame(i: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(i)
-    base = rng.normal(size=(N, 3)).astype(np.float32)
-    t = np.tile(np.eye(4, dtype=np.float32), (N, 1, 1))
-    t[:, :3, 3] = base * 0.01
-    tv = np.tile(np.eye(4, dtype=np.float32), (V, 1, 1))
-    return {
-        "pose": rng.normal(size=P).astype(np.float32),
-        "body_xyz": base,
-        "body_normal": rng.normal(size=(N, 3)).astype(np.float32),
-        "body_transform": t,
-        "body_gt_label": rng.integers(0, 3, N).astype(np.uint8),
-        "verts_xyz": rng.normal(size=(V, 3)).astype(np.float32),
-        "verts_transform": tv,
-        "scan_xyz": rng.normal(size=(S, 3)).astype(np.float32),
-        "scan_normal": rng.normal(size=(S, 3)).astype(np.float32),
-        "scan_label": rng.integers(0, 3, S).astype(np.uint8),
-    }
+from model.data import COLUMNS, TRAIN_COLUMNS, FrameDataset, FrameStream, ShardReader, collate
+from pipeline.engine import Cache
+from pipeline.io import load_npz
+from pipeline.stages import PIPELINE
+from pipeline.subject import find_subject
 
 
 class NpzPerFrame(Dataset):
-    """The official FreeCloth/POP access pattern: one .npz per frame, np.load in __getitem__."""
+    """The official access pattern: one .npz per frame, np.load + torch conversion in __getitem__."""
 
     def __init__(self, files: list[Path]):
         self.files = files
@@ -51,82 +38,107 @@ class NpzPerFrame(Dataset):
     def __len__(self) -> int:
         return len(self.files)
 
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        z = np.load(self.files[i])
-        out = {k: z[k] for k in z.files}
-        out["body_transform"] = out["body_transform"][:, :3]
-        out["verts_transform"] = out["verts_transform"][:, :3]
-        out["frame"] = i
-        return out
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        dd = np.load(self.files[i])
+        return {
+            "frame": i,
+            "body_verts": torch.tensor(dd["body_verts"]).float(),
+            "vtransf": torch.tensor(dd["vtransf"]).float(),
+            "scan_pc": torch.tensor(dd["scan_pc"]).float(),
+            "scan_n": torch.tensor(dd["scan_n"]).float(),
+            "posmap256": torch.tensor(dd["posmap256"]).float().permute(2, 0, 1),
+            "posmap128": torch.tensor(dd["posmap128"]).float().permute(2, 0, 1),
+        }
 
 
-def measure(ds: Dataset, workers: int, batch: int = 8, epochs: int = 2) -> tuple[float, float]:
-    """(frames/s over `epochs` full passes, seconds to the first batch)."""
-    dl = DataLoader(ds, batch_size=batch, num_workers=workers, collate_fn=collate, persistent_workers=False)
+def npz_collate(items: list[dict]) -> dict[str, torch.Tensor]:
+    out = {k: torch.stack([it[k] for it in items]) for k in items[0] if k != "frame"}
+    out["frame"] = torch.tensor([it["frame"] for it in items])
+    return out
+
+
+def write_official(root: Path, reader: ShardReader, bp_pixel: np.ndarray) -> list[Path]:
+    files = []
+    full = ShardReader(reader.root, reader.split)
+    for i in range(len(full)):
+        f = full.read(i)
+        pm256 = np.zeros((256, 256, 3), np.float32)
+        pm256[bp_pixel[:, 0], bp_pixel[:, 1]] = f["body_xyz"]
+        p = root / f"frame_{i:04d}.npz"
+        np.savez(  # ReSynth ships uncompressed npz
+            p,
+            body_verts=f["verts_xyz"],
+            vtransf=f["verts_transform"][:, :, :3],
+            scan_pc=f["scan_xyz"],
+            scan_n=f["scan_normal"],
+            posmap256=pm256,
+            posmap128=pm256[::2, ::2].copy(),
+            scan_name=np.array(f"frame_{i:04d}"),
+        )
+        files.append(p)
+    return files
+
+
+def measure(ds: Dataset, collate_fn, workers: int, epochs: int, batch: int = 8) -> tuple[float, float, float]:
+    """(frames/s over `epochs` passes, seconds to the first batch from a cold DataLoader, MB per frame)."""
     t0 = time.perf_counter()
-    it = iter(dl)
-    next(it)
-    first = time.perf_counter() - t0
-    n = 0
-    t0 = time.perf_counter()
+    shuffle = None if isinstance(ds, IterableDataset) else True
+    kw = {"num_workers": workers, "collate_fn": collate_fn, "shuffle": shuffle, "persistent_workers": workers > 0}
+    dl = DataLoader(ds, batch_size=batch, **kw)
+    first = next(iter(dl))
+    t_first = time.perf_counter() - t0
+    mb = sum(v.numel() * v.element_size() for v in first.values()) / len(first["frame"]) / 1e6
+    n, t0 = 0, time.perf_counter()
     for _ in range(epochs):
         for b in dl:
             n += len(b["frame"])
-    return n / (time.perf_counter() - t0), first
-
-
-def dir_mb(p: Path, pattern: str) -> float:
-    return sum(f.stat().st_size for f in p.rglob(pattern)) / 1e6
+    return n / (time.perf_counter() - t0), t_first, mb
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=64)
+    ap.add_argument("--subject", default="demo-skirt")
+    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--cache-dir", default=os.environ.get("FREECLOTH_CACHE", "~/.cache/freecloth"))
     args = ap.parse_args()
     torch.set_num_threads(1)
+    cache = Cache(Path(args.cache_dir).expanduser())
+    res = PIPELINE.run(find_subject(args.subject), cache, ["shards"], workers=2)
+    root = res["shards"].artifact.path
+    sub = load_npz(root / "subject.npz")
+    train = ShardReader(root, "train", TRAIN_COLUMNS)
+    print(f"subject {args.subject}: {len(train)} train frames, shards {root}")
+    mb_pq = sum(p.stat().st_size for p in (root / "train").glob("*.parquet")) / 1e6
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp)
-        recs = [{"id": i, "sequence": "synth"} for i in range(args.frames)]
-        frames = {i: synth_frame(i) for i in range(args.frames)}
-        t0 = time.perf_counter()
-        write_split(root / "shards", "train", "bench", recs, lambda r: frames[r["id"]], frames_per_shard=32)
-        t_write = time.perf_counter() - t0
-        npz_dir = root / "npz"
-        npz_dir.mkdir()
-        files = []
-        for i, f in frames.items():
-            p = npz_dir / f"frame_{i:04d}.npz"
-            np.savez(p, **f)  # POP/FreeCloth ship uncompressed npz
-            files.append(p)
-        mb_pq, mb_npz = dir_mb(root / "shards", "*.parquet"), dir_mb(npz_dir, "*.npz")
-        per_frame_mb = sum(a.nbytes for a in frames[0].values()) / 1e6
-        print(f"frames: {args.frames}; decoded size per frame {per_frame_mb:.1f} MB")
-        print(f"shards written in {t_write:.2f} s: {mb_pq:.1f} MB Parquet vs {mb_npz:.1f} MB npz")
-        ours = FrameDataset(root / "shards", "train")
+        files = write_official(Path(tmp), train, sub["bp_pixel"])
+        mb_npz = sum(p.stat().st_size for p in files) / 1e6
+        print(f"on disk: Parquet (all tables) {mb_pq:.1f} MB, official npz {mb_npz:.1f} MB")
         base = NpzPerFrame(files)
-        for ds in (ours, base):  # warm the page cache for both
+        sets = {
+            "parquet TRAIN_COLUMNS": FrameDataset(root, "train", TRAIN_COLUMNS),
+            "parquet ALL columns": FrameDataset(root, "train", COLUMNS),
+            "parquet TRAIN + cache": FrameDataset(root, "train", TRAIN_COLUMNS, cache_mb=2048),
+        }
+        for ds in (base, *sets.values()):  # warm the page cache for every reader
             for i in range(len(ds)):
                 ds[i]
-        # raw item access (what a worker does per item)
-        for name, ds in (("parquet", ours), ("npz", base)):
-            t0 = time.perf_counter()
-            for i in range(len(ds)):
-                ds[i]
-            dt = (time.perf_counter() - t0) / len(ds)
-            print(f"item access {name:8s}: {dt * 1e3:7.2f} ms/frame ({per_frame_mb / dt:8.0f} MB/s)")
-        rows = []
+        rows = {}
         for workers in (0, 2):
-            fo, firsto = measure(ours, workers)
-            fb, firstb = measure(base, workers)
-            rows.append((workers, fo, fb, firsto, firstb))
+            fb, tb, mbb = measure(base, npz_collate, workers, args.epochs)
+            rows[("npz", workers)] = (fb, tb)
             print(
-                f"DataLoader batch 8, workers {workers}: parquet {fo:7.1f} frames/s ({fo * per_frame_mb:6.0f} MB/s), "
-                f"npz {fb:7.1f} frames/s ({fb * per_frame_mb:6.0f} MB/s), ratio {fo / fb:5.2f}x; "
-                f"first batch {firsto * 1e3:.0f} ms vs {firstb * 1e3:.0f} ms"
+                f"[workers {workers}] official npz         : {fb:7.1f} frames/s {fb * mbb:7.0f} MB/s  "
+                f"first batch {tb * 1e3:6.0f} ms  ({mbb:.2f} MB/frame)"
             )
-        st = FrameStream(root / "shards", "train", shuffle=True, seed=0)
-        fs, _ = measure(st, 0)
-        print(f"iterable (shuffled) workers 0: {fs:.1f} frames/s")
+            for name, ds in sets.items():
+                f, t, mb = measure(ds, collate, workers, args.epochs)
+                print(
+                    f"[workers {workers}] {name:21s}: {f:7.1f} frames/s {f * mb:7.0f} MB/s  "
+                    f"first batch {t * 1e3:6.0f} ms  ({mb:.2f} MB/frame)  ratio {f / fb:5.2f}x"
+                )
+        st = FrameStream(root, "train", shuffle=True, seed=0, columns=TRAIN_COLUMNS)
+        f, t, _ = measure(st, collate, 0, args.epochs)
+        print(f"[workers 0] parquet stream (shuffled) : {f:7.1f} frames/s  ratio {f / rows[('npz', 0)][0]:5.2f}x")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ to pickle into DataLoader workers (``num_workers > 0``).
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -50,9 +51,15 @@ class ShardReader:
     """
 
     def __init__(
-        self, root: Path | str, split: str = "train", columns: Mapping[str, Sequence[str]] | None = None
+        self,
+        root: Path | str,
+        split: str = "train",
+        columns: Mapping[str, Sequence[str]] | None = None,
+        cache_mb: float = 0.0,
     ) -> None:
-        """columns: table -> the columns to read (default: all of COLUMNS); reading fewer is proportionally faster."""
+        """columns: table -> the columns to read (default: all of COLUMNS); reading fewer is proportionally faster.
+        cache_mb: keep up to this many MB of decoded frames per process (LRU), so later epochs skip the decode;
+        0 disables it. Nothing is loaded up front either way."""
         self.root, self.split = Path(root), split
         self.columns = {t: tuple(c) for t, c in (columns if columns is not None else COLUMNS).items()}
         bad = [f"{t}.{c}" for t, cs in self.columns.items() for c in cs if t not in COLUMNS or c not in COLUMNS[t]]
@@ -75,13 +82,17 @@ class ShardReader:
                     raise ArtifactError(f"{self._path(t, int(k))}: {meta.num_row_groups} row groups, index says {n_rg}")
         self._files: dict[tuple[str, int], pq.ParquetFile] = {}
         self._pid = -1
+        self.cache_bytes = int(cache_mb * 1e6)
+        self._cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self._cached_bytes = 0
 
     def _path(self, table: str, shard: int) -> Path:
         return self.root / self.split / f"{table}-{shard:03d}.parquet"
 
     def _file(self, table: str, shard: int) -> pq.ParquetFile:
-        if self._pid != os.getpid():  # fresh handles in each worker process
+        if self._pid != os.getpid():  # fresh handles (and an empty frame cache) in each worker process
             self._files, self._pid = {}, os.getpid()
+            self._cache, self._cached_bytes = OrderedDict(), 0
         key = (table, shard)
         if key not in self._files:
             self._files[key] = pq.ParquetFile(self._path(table, shard), memory_map=True)
@@ -91,6 +102,19 @@ class ShardReader:
         return len(self.frame_ids)
 
     def read(self, i: int) -> dict[str, Any]:
+        if self.cache_bytes and self._pid == os.getpid() and i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        out = self._read(i)
+        if self.cache_bytes:
+            self._cache[i] = out
+            self._cached_bytes += sum(v.nbytes for v in out.values() if isinstance(v, np.ndarray))
+            while self._cached_bytes > self.cache_bytes and len(self._cache) > 1:
+                _, old = self._cache.popitem(last=False)
+                self._cached_bytes -= sum(v.nbytes for v in old.values() if isinstance(v, np.ndarray))
+        return out
+
+    def _read(self, i: int) -> dict[str, Any]:
         k, g = int(self.shard[i]), int(self.row_group[i])
         out: dict[str, Any] = {"frame": int(self.frame_ids[i]), "pose": self.poses[i]}
         for t in self.tables:
@@ -105,15 +129,21 @@ class ShardReader:
 
     def __getstate__(self) -> dict[str, Any]:
         st = self.__dict__.copy()
-        st["_files"], st["_pid"] = {}, -1
+        st["_files"], st["_pid"], st["_cache"], st["_cached_bytes"] = {}, -1, OrderedDict(), 0
         return st
 
 
 class FrameDataset(Dataset):
     """Map-style dataset over a split (random access by index)."""
 
-    def __init__(self, root: Path | str, split: str = "train", columns: Mapping[str, Sequence[str]] | None = None):
-        self.reader = ShardReader(root, split, columns)
+    def __init__(
+        self,
+        root: Path | str,
+        split: str = "train",
+        columns: Mapping[str, Sequence[str]] | None = None,
+        cache_mb: float = 0.0,
+    ) -> None:
+        self.reader = ShardReader(root, split, columns, cache_mb)
 
     def __len__(self) -> int:
         return len(self.reader)
@@ -132,8 +162,9 @@ class FrameStream(IterableDataset):
         shuffle: bool = True,
         seed: int = 0,
         columns: Mapping[str, Sequence[str]] | None = None,
+        cache_mb: float = 0.0,
     ) -> None:
-        self.reader = ShardReader(root, split, columns)
+        self.reader = ShardReader(root, split, columns, cache_mb)
         self.shuffle, self.seed, self.epoch = shuffle, seed, 0
 
     def set_epoch(self, epoch: int) -> None:

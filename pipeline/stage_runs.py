@@ -317,6 +317,7 @@ def run_shards(ctx: StageContext) -> dict[str, Any]:
         vertex_parts=body["vertex_parts"],
         bp_face=body["bp_face"],
         bp_bary=body["bp_bary"],
+        bp_pixel=body["bp_pixel"],
         bp_canonical=body["bp_canonical"],
         bp_normal=body["bp_normal"],
         bp_part=body["bp_part"],

@@ -157,7 +157,7 @@ STAGES = (
     ),
     Stage(
         "shards",
-        "1",
+        "2",
         ("body", "frames", "cutmap"),
         _shard_params,
         "pipeline.stage_runs:run_shards",

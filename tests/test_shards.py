@@ -145,3 +145,14 @@ def test_fixed_size_list_zero_copy() -> None:
 
     got = _column_numpy(pa.chunked_array([arr]), "xyz")
     np.testing.assert_array_equal(got, a)
+
+
+def test_frame_cache_is_bounded_lru(shard_root: Path) -> None:
+    per_frame = sum(v.nbytes for v in ShardReader(shard_root, "train").read(0).values() if isinstance(v, np.ndarray))
+    r = ShardReader(shard_root, "train", cache_mb=2.5 * per_frame / 1e6)
+    a = r.read(0)
+    assert r.read(0) is a  # served from the cache
+    r.read(1)
+    r.read(2)  # over budget: frame 0 (least recently used) is evicted
+    assert 0 not in r._cache and set(r._cache) == {1, 2}
+    np.testing.assert_array_equal(r.read(0)["scan_xyz"], a["scan_xyz"])
