@@ -29,8 +29,14 @@ def run_body(ctx: StageContext) -> dict[str, Any]:
     from .parts import parts_png
 
     p = ctx.params
-    model = body_model_for(p, ctx.cache.root)
-    arrays = build_body_arrays(model, resolution=p.body.uv_resolution)
+    if p.source == "resynth":
+        from .resynth import resynth_body_arrays
+
+        arrays = resynth_body_arrays(
+            p.resynth.root, p.resynth.subject, p.resynth.uv_assets, p.body.model_path, resolution=p.body.uv_resolution
+        )
+    else:
+        arrays = build_body_arrays(body_model_for(p, ctx.cache.root), resolution=p.body.uv_resolution)
     save_npz(ctx.out_dir / "body.npz", **arrays)
     parts_png(
         ctx.out_dir / "parts.png",
@@ -137,10 +143,49 @@ def run_frames(ctx: StageContext) -> dict[str, Any]:
     }
 
 
-def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
-    from .errors import FreeclothError
+def _resynth_job(rec: dict[str, Any]) -> tuple[int, dict[str, np.ndarray]]:
+    from .resynth import load_resynth_frame, resynth_frame_arrays
 
-    raise FreeclothError(f"{ctx.subject.id}: the 'resynth' frames source is not wired yet")
+    w = _WORKER
+    body = w["body"]
+    fr = load_resynth_frame(Path(w["root"]) / rec["file"], n_vertices=len(body["canonical_vertices"]))
+    arrays = resynth_frame_arrays(
+        fr,
+        body["canonical_vertices"],
+        body["vertex_parts"],
+        len(body["bp_face"]),
+        bp_gt_label=w["gt"],
+        with_mesh=rec["id"] == w["canonical"],  # only the cut-map frame needs a (Poisson) scan mesh
+    )
+    return rec["id"], arrays
+
+
+def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
+    """ReSynth frames: every npz of <root>/<subject>/{train,test}; the split is the folder's."""
+    from .resynth import load_cut_map, resynth_index
+
+    spec = ctx.params.resynth
+    body = load_body(ctx.inputs["body"])
+    index = resynth_index(spec.root, spec.subject, n_vertices=len(body["canonical_vertices"]))
+    gt = load_cut_map(spec.cut_map, spec.subject, len(body["bp_face"])) if spec.cut_map else None
+    _WORKER.update(body=body, root=str(spec.root), gt=gt, canonical=index["canonical_frame"])
+    (ctx.out_dir / "frames").mkdir()
+    try:
+        for fid, arrays in ctx.map(_resynth_job, index["frames"]):
+            save_npz(frame_path(ctx.out_dir, fid), **arrays)
+    finally:
+        _WORKER.clear()
+    write_json(ctx.out_dir / "index.json", {**index, "source": "resynth"})
+    from .scan import frames_contact_sheet
+
+    c = index["canonical_frame"]
+    save_png(ctx.out_dir / "contact.png", frames_contact_sheet([load_npz(frame_path(ctx.out_dir, c))]))
+    recs = index["frames"]
+    return {
+        "frames": len(recs),
+        "splits": {s: sum(r["split"] == s for r in recs) for s in ("train", "test")},
+        "canonical_frame": c,
+    }
 
 
 # ----------------------------------------------------------------------------------------------------------- render

@@ -25,6 +25,7 @@ class BodyStageParams(_P):
     source: Literal["demo", "resynth"]
     body: BodySpec
     resynth: ResynthSpec | None = None
+    files_sha256: dict[str, str] = {}  # user-supplied inputs enter the key by content
 
 
 class FramesStageParams(_P):
@@ -32,6 +33,7 @@ class FramesStageParams(_P):
     garment: dict[str, Any]
     frames: FramesSpec
     resynth: ResynthSpec | None = None
+    files_fingerprint: str | None = None  # ReSynth frame files: names, sizes and mtimes
 
 
 class SegmentStageParams(_P):
@@ -85,12 +87,30 @@ def segment_params(s: Subject) -> SegmentStageParams:
 
 
 def _body_params(s: Subject) -> BodyStageParams:
-    return BodyStageParams(source=s.source, body=s.body, resynth=s.resynth)
+    files: dict[str, str] = {}
+    if s.source == "resynth" and s.resynth is not None:
+        for p in sorted(Path(s.resynth.uv_assets).glob("*.npy")):
+            files[f"uv_assets/{p.name}"] = _file_sha(p)
+        if s.body.model_path is not None:
+            mp = Path(s.body.model_path)
+            for p in sorted(mp.rglob("*.npz")) if mp.is_dir() else [mp]:
+                files[f"model/{p.name}"] = _file_sha(p)
+    return BodyStageParams(source=s.source, body=s.body, resynth=s.resynth, files_sha256=files)
 
 
 def _frames_params(s: Subject) -> FramesStageParams:
-    garment = s.garment_spec().model_dump(mode="json") if s.source == "demo" else {}
-    return FramesStageParams(source=s.source, garment=garment, frames=s.frames, resynth=s.resynth)
+    if s.source == "demo":
+        return FramesStageParams(source="demo", garment=s.garment_spec().model_dump(mode="json"), frames=s.frames)
+    assert s.resynth is not None
+    h = hashlib.sha256()
+    for p in sorted((Path(s.resynth.root) / s.resynth.subject).rglob("*.npz")):
+        st = p.stat()
+        h.update(f"{p.relative_to(s.resynth.root)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    if s.resynth.cut_map is not None:
+        h.update(_file_sha(Path(s.resynth.cut_map)).encode())
+    return FramesStageParams(
+        source="resynth", garment={}, frames=s.frames, resynth=s.resynth, files_fingerprint=h.hexdigest()
+    )
 
 
 def _render_params(s: Subject) -> RenderParams:

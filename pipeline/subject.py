@@ -45,7 +45,7 @@ class SequenceSpec(Strict):
 
 
 class FramesSpec(Strict):
-    sequences: list[SequenceSpec] = Field(min_length=1)
+    sequences: list[SequenceSpec] = Field(default_factory=list)  # demo only; ReSynth frames come from its folders
     scan_points: int = Field(40000, ge=1000, le=1_000_000)
     seed: int = 0
 
@@ -103,8 +103,13 @@ class Subject(Strict):
 
     @model_validator(mode="after")
     def _check(self) -> Subject:
-        if self.source == "resynth" and self.resynth is None:
-            raise ValueError("resynth: required when source is 'resynth'")
+        if self.source == "resynth":
+            if self.resynth is None:
+                raise ValueError("resynth: required when source is 'resynth'")
+            if self.body.model != "smplx":
+                raise ValueError("body.model: ReSynth subjects need 'smplx' (and body.model_path)")
+        elif not self.frames.sequences:
+            raise ValueError("frames.sequences: at least one sequence is required for demo subjects")
         if self.source == "demo":
             self.garment_spec()  # validates the garment section
         self.stage_models()  # validates the per-stage parameter sections
