@@ -13,9 +13,7 @@ from .subject import SegmentParams, Subject, find_subject
 LABEL_NAMES = ("unclothed", "deformed", "generated")
 
 
-def with_segmenter(
-    subject: Subject, segmenter: str | None, encoder: Path | None, decoder: Path | None
-) -> Subject:
+def with_segmenter(subject: Subject, segmenter: str | None, encoder: Path | None, decoder: Path | None) -> Subject:
     """The subject with CLI/env overrides of its segment parameters (flags beat env vars beat the manifest)."""
     seg = subject.stages.segment
     enc = encoder or _env_path("FREECLOTH_SAM_ENCODER") or seg.sam_encoder
