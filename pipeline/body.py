@@ -42,14 +42,24 @@ def build_body_arrays(model: BodyModel, resolution: int = 256) -> dict[str, np.n
     bp_canonical (N, 3) f32, bp_normal (N, 3) f32, bp_part (N,) u8 (N body points of the UV raster at
     `resolution`^2).
     """
-    verts = np.asarray(model.canonical_vertices, dtype=np.float32)
-    faces = np.asarray(model.faces, dtype=np.int32)
-    parts = np.asarray(model.vertex_parts, dtype=np.uint8)
     bp = rasterize_uv(model.corner_uvs, resolution)
+    return body_arrays(model.canonical_vertices, model.faces, model.corner_uvs, model.vertex_parts, bp)
+
+
+def body_arrays(
+    vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, vertex_parts: np.ndarray, bp: BodyPoints
+) -> dict[str, np.ndarray]:
+    """The body artifact's arrays (exactly BODY_KEYS and dtypes) from a canonical mesh and its body points.
+
+    vertices: (V, 3), faces: (F, 3), corner_uvs: (F, 3, 2), vertex_parts: (V,), bp: the N body points.
+    """
+    verts = np.asarray(vertices, dtype=np.float32)
+    faces = np.asarray(faces, dtype=np.int32)
+    parts = np.asarray(vertex_parts, dtype=np.uint8)
     arrays = {
         "canonical_vertices": verts,
         "faces": faces,
-        "corner_uvs": np.asarray(model.corner_uvs, dtype=np.float32),
+        "corner_uvs": np.asarray(corner_uvs, dtype=np.float32),
         "vertex_parts": parts,
         "vertex_normals": vertex_normals(verts, faces),
         "bp_face": bp.face,

@@ -66,11 +66,10 @@ from typing import Any
 
 import numpy as np
 
-from .body import BODY_ARRAYS, BODY_KEYS
-from .bodypoints import BodyPoints, interpolate, pixel_centers_uv, point_normals
+from .body import body_arrays
+from .bodypoints import BodyPoints, pixel_centers_uv
 from .errors import FreeclothError
-from .geometry import vertex_normals
-from .parts import Part, point_parts
+from .parts import Part
 
 UV_MASK_FILE = "uv_mask256_with_faceid_smplx.npy"
 UV_BARY_FILE = "bary_coords_smplx_uv256.npy"
@@ -585,20 +584,7 @@ def body_arrays_from_smplx(
         corner_uvs = orient_corner_uvs(model.corner_uvs, bp)
     else:
         corner_uvs = corner_uvs_from_raster(faces, bp)
-    arrays = {
-        "canonical_vertices": verts,
-        "faces": faces,
-        "corner_uvs": corner_uvs,
-        "vertex_parts": parts,
-        "vertex_normals": vertex_normals(verts, faces),
-        "bp_face": bp.face,
-        "bp_bary": bp.bary,
-        "bp_pixel": bp.pixel,
-        "bp_canonical": interpolate(verts, faces, bp).astype(np.float32),
-        "bp_normal": point_normals(verts, faces, bp),
-        "bp_part": point_parts(parts, faces, bp.face, bp.bary),
-    }
-    return {k: np.ascontiguousarray(arrays[k], dtype=BODY_ARRAYS[k][0]) for k in BODY_KEYS}
+    return body_arrays(verts, faces, corner_uvs, parts, bp)
 
 
 def resynth_body_arrays(

@@ -8,6 +8,17 @@ from pipeline.anny_body import AnnyBody, default_cache_dir
 from pipeline.bodypoints import BodyPoints, rasterize_uv
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """The tests' tensors are small: one intra-op thread is faster, and far faster on a busy 2-core machine."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def body_model() -> AnnyBody:
     """anny with the default phenotype, its model data in $FREECLOTH_CACHE (default ~/.cache/freecloth)."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -18,15 +17,6 @@ from model.losses import (
     reconstruction_losses,
     residual_loss,
 )
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    """Small tensors: one intra-op thread is faster, and far faster on a busy 2-core machine (spinning workers)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _plane(spacing: float = 0.02, n: int = 12, z: float = 0.0) -> torch.Tensor:

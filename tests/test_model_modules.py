@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -16,15 +15,6 @@ from model.encoders import PartPoseEncoder, PointNet2LocalEncoder, compute_topol
 from model.generator import FoldingGenerator, make_grid
 from model.losses import chamfer_loss
 from pipeline.errors import FreeclothError
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    """Small tensors: one intra-op thread is faster, and far faster on a busy 2-core machine (spinning workers)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _gen(seed: int) -> torch.Generator:
