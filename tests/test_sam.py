@@ -485,3 +485,31 @@ def test_timings_with_small_models(sam: SamOnnx) -> None:
         f"{t_pred * 1e3:.1f} ms, choose_prompts {t_choose * 1e3:.1f} ms, segment_with_prompts (2 rounds, cached "
         f"embedding) {t_seg * 1e3:.1f} ms"
     )
+
+
+def test_sam_backend_through_the_dag_and_cli(models: dict[str, Path], demo_pipeline, tmp_path: Path) -> None:
+    """`freecloth cutmap --segmenter sam` with (tiny) ONNX files: the segment stage runs SAM and keys on the files."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(
+        os.environ,
+        FREECLOTH_CACHE=str(demo_pipeline["cache"].root),
+        FREECLOTH_MANIFESTS=str(demo_pipeline["manifest"].parent),
+    )
+    args = ["cutmap", "test-skirt", "--segmenter", "sam"]
+    files = ["--sam-encoder", str(models["enc_x"]), "--sam-decoder", str(models["dec"])]
+    r = subprocess.run([sys.executable, str(root / "cli.py"), *args, *files], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "(sam segmenter)" in r.stdout and "IoU generated" in r.stdout
+    refs = demo_pipeline["cache"].refs()["test-skirt"]
+    assert refs["segment"] != demo_pipeline["results"]["segment"].key  # a different artifact than the geometric one
+    seg = demo_pipeline["cache"].get("segment", refs["segment"])
+    assert seg.manifest["params"]["sam_encoder_sha256"] and seg.manifest["stats"]["backend"] == "sam"
+    # missing ONNX file: one line naming the flag
+    bad = ["--sam-encoder", str(tmp_path / "nope.onnx"), "--sam-decoder", str(models["dec"])]
+    r = subprocess.run([sys.executable, str(root / "cli.py"), *args, *bad], capture_output=True, text=True, env=env)
+    assert r.returncode == 1 and "nope.onnx: file not found (--sam-encoder)" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
