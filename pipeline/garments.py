@@ -551,22 +551,9 @@ def _warp_near() -> Any:
     """warp (quiet) and an unsigned closest-point kernel with a distance cap (far points exit the BVH early)."""
     global _wp, _near_kernel
     if _wp is None:
-        import os
-        import sys
+        from .sdf import warp_module
 
-        import warp as wp
-
-        wp.config.quiet = True
-        wp.config.log_level = wp.LOG_WARNING
-        sys.stderr.flush()
-        saved = os.dup(2)  # silence the native "no CUDA driver" notice of wp.init()
-        try:
-            with open(os.devnull, "w") as devnull:
-                os.dup2(devnull.fileno(), 2)
-                wp.init()
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
+        wp = warp_module()  # imported and initialised quietly, once, by the SDF module
 
         @wp.kernel
         def near_kernel(

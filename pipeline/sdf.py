@@ -23,7 +23,7 @@ _CACHE_SIZE = 16
 _mesh_cache: OrderedDict[tuple[str, int], _WarpMesh] = OrderedDict()
 
 
-def _warp() -> Any:
+def warp_module() -> Any:
     """Import and initialise warp quietly (no banner), once; build the two query kernels."""
     global _wp
     if _wp is None:
@@ -85,7 +85,7 @@ class _WarpMesh:
     """A warp mesh (with winding-number support) that refits in place when its vertices change."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        wp = _warp()
+        wp = warp_module()
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float32).copy()
         self._points = wp.array(self.vertices, dtype=wp.vec3, device="cpu")
@@ -105,7 +105,7 @@ class _WarpMesh:
 
     def query(self, points: np.ndarray, sign: Sign = "winding") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """points: (M, 3) -> sdf (M,) float32, closest (M, 3) float32, face (M,) int32."""
-        wp = _warp()
+        wp = warp_module()
         p = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         m = p.shape[0]
         sdf = np.empty(m, dtype=np.float32)
