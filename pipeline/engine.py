@@ -37,7 +37,7 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 MANIFEST = "manifest.json"
-ENGINE_VERSION = "1"
+ENGINE_VERSION = "2"  # bump when the bytes a stage writes change for the same inputs (e.g. npz level)
 
 
 # ----------------------------------------------------------------------------------------------------------- stages

@@ -29,7 +29,7 @@ from .garments import (
     garment_rig,
     near_signed_distance,
 )
-from .geometry import barycentric_interpolate, ortho_camera, ray_cast, sample_surface, vertex_normals
+from .geometry import barycentric_interpolate, ortho_camera, ray_cast, sample_surface
 from .parts import UNCLOTHED_PARTS
 
 LABEL_SKIN, LABEL_NEAR, LABEL_LOOSE = 0, 1, 2
@@ -406,8 +406,3 @@ def frames_contact_sheet(
         rows.append(np.concatenate(parts, axis=1))
     white_h = np.full((gap, rows[0].shape[1], 3), 255, dtype=np.uint8)
     return np.concatenate([rows[0], white_h, rows[1]], axis=0)
-
-
-def scan_vertex_normals(scan_vertices: np.ndarray, scan_faces: np.ndarray) -> np.ndarray:
-    """(Vs, 3) unit vertex normals of a scan mesh (convenience for viewers)."""
-    return vertex_normals(scan_vertices, scan_faces)
