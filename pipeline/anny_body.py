@@ -200,8 +200,15 @@ class AnnyBody:
         self.model_path = ensure_model_data(Path(cache_dir) if cache_dir is not None else None)
         model = _load_anny(self.model_path)
         self._anny = model
-        with torch.no_grad():
-            out = model(phenotype_kwargs=self.phenotype.as_dict())
+        # one intra-op thread: float reductions then do not depend on the machine's thread count, so the same
+        # phenotype gives byte-identical canonical bodies everywhere (a reproducibility requirement of artifacts)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                out = model(phenotype_kwargs=self.phenotype.as_dict())
+        finally:
+            torch.set_num_threads(threads)
         rest = out["rest_vertices"][0].double().numpy()
         rest_poses = out["rest_bone_poses"][0].double().numpy()
 
