@@ -1,0 +1,502 @@
+"""The hybrid FreeCloth model: branch layout against the cut map, exact unclothed/deformed geometry, LBS-free
+generation, the flip augmentation, the deform-only ablation, FPS at evaluation, parameter counts.
+
+Until the lead's `demo_shards` fixture exists these tests run on a small *synthetic* shards artifact written here:
+the real anny body (session fixture `body_model`) posed by a few leg swings, body points from a coarse UV raster,
+a cut map "head/hands/feet unclothed, upper legs generated, rest deformed", and a GT scan made of the offset posed
+body plus a pose-following cone skirt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model import ops
+from model.config import ModelConfig, parameter_counts
+from model.data import TRAIN_COLUMNS, FrameDataset, collate
+from model.freecloth import (
+    DEFORMED,
+    FLIP_SWAP,
+    GENERATED,
+    UNCLOTHED,
+    FreeCloth,
+    SubjectConstants,
+    flip_condition,
+)
+from pipeline.bodypoints import interpolate, point_normals, point_transforms, rasterize_uv
+from pipeline.errors import ArtifactError
+from pipeline.geometry import sample_surface, vertex_normals
+from pipeline.io import save_npz, write_json
+from pipeline.parts import LEG_PARTS, UNCLOTHED_PARTS, Part, point_parts
+from pipeline.shards import write_split
+from pipeline.stage_runs import leg_condition_ids
+
+SYNTH_SUBJECT = "synthetic-skirt"
+
+
+# ------------------------------------------------------------------------------------------ synthetic shards
+
+
+def _leg_pose(body, phase: float, amp: float) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """A walk-like leg swing (axis-angle about +X, world axes) and a little knee bend."""
+    s = math.sin(phase)
+    return body.pose_vector(
+        {
+            "upperleg01.L": (-amp * s, 0.0, 0.0),
+            "upperleg01.R": (amp * s, 0.0, 0.0),
+            "lowerleg01.L": (0.5 * amp * (1 + s), 0.0, 0.0),
+            "lowerleg01.R": (0.5 * amp * (1 - s), 0.0, 0.0),
+        }
+    )
+
+
+def _skirt(verts: np.ndarray, parts: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A cone skirt from the hips to above the knees that follows the legs: points (n, 3), unit normals (n, 3)."""
+    upper = np.isin(parts, [Part.UPPERLEG_L, Part.UPPERLEG_R])
+    lower = np.isin(parts, [Part.LOWERLEG_L, Part.LOWERLEG_R])
+    top = verts[upper][verts[upper][:, 2] > np.quantile(verts[upper][:, 2], 0.9)].mean(0)
+    knee = verts[lower][verts[lower][:, 2] > np.quantile(verts[lower][:, 2], 0.9)].mean(0)
+    axis = knee - top
+    theta = rng.uniform(0, 2 * np.pi, n)
+    s = rng.uniform(0, 0.8, n)
+    radius = 0.17 + 0.08 * s
+    ring = np.stack([np.cos(theta), 0.8 * np.sin(theta), np.zeros(n)], 1)
+    pts = top + s[:, None] * axis + radius[:, None] * ring
+    nrm = np.stack([np.cos(theta), np.sin(theta) / 0.8, np.zeros(n)], 1)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    return pts.astype(np.float32), nrm.astype(np.float32)
+
+
+def write_synthetic_shards(
+    root: Path,
+    body,  # type: ignore[no-untyped-def]
+    n_train: int = 6,
+    n_test: int = 2,
+    uv_resolution: int = 48,
+    scan_points: int = 1200,
+    leg_samples: int = 48,
+    seed: int = 0,
+) -> Path:
+    """Write a small `shards`-artifact-shaped directory (subject.npz, subject.json, train/, test/) for `body`.
+
+    Returns `root`. Deterministic for a given seed.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    canonical = np.asarray(body.canonical_vertices, np.float32)
+    faces = np.asarray(body.faces, np.int32)
+    vparts = np.asarray(body.vertex_parts, np.uint8)
+    bp = rasterize_uv(body.corner_uvs, uv_resolution)
+    bp_part = point_parts(vparts, faces, bp.face, bp.bary)
+    cut = np.ones(len(bp), np.uint8)
+    cut[np.isin(bp_part, [int(p) for p in UNCLOTHED_PARTS])] = 0
+    cut[np.isin(bp_part, [Part.UPPERLEG_L, Part.UPPERLEG_R])] = 2
+    skirt_face = np.isin(vparts[faces], [Part.UPPERLEG_L, Part.UPPERLEG_R]).any(axis=1)  # under the skirt
+
+    save_npz(
+        root / "subject.npz",
+        canonical_vertices=canonical,
+        faces=faces,
+        vertex_normals=vertex_normals(canonical, faces),
+        vertex_parts=vparts,
+        bp_face=bp.face.astype(np.int32),
+        bp_bary=bp.bary.astype(np.float32),
+        bp_canonical=interpolate(canonical, faces, bp).astype(np.float32),
+        bp_normal=point_normals(canonical, faces, bp),
+        bp_part=bp_part,
+        cutmap=cut,
+        leg_ids=leg_condition_ids(bp_part, leg_samples, seed=seed),
+    )
+    counts = {str(k): int((cut == k).sum()) for k in (0, 1, 2)}
+    write_json(root / "subject.json", {"subject": SYNTH_SUBJECT, "cutmap_key": f"synthetic-{seed}", "counts": counts})
+    n_skirt = scan_points // 3
+
+    def arrays(rec: dict) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng((seed, rec["id"]))
+        pose = _leg_pose(body, rec["phase"], 0.35)
+        verts, transforms = body.pose_batch(pose[None])
+        verts, transforms = verts[0], transforms[0]
+        t_bp = point_transforms(transforms, faces, bp, canonical)
+        surf = sample_surface(verts, faces[~skirt_face], scan_points - n_skirt, rng, smooth_normals=True)
+        skirt_xyz, skirt_n = _skirt(verts, vparts, n_skirt, rng)
+        scan_xyz = np.concatenate([surf.points + 0.004 * surf.normals, skirt_xyz])
+        scan_n = np.concatenate([surf.normals, skirt_n])
+        return {
+            "pose": pose,
+            "body_xyz": interpolate(verts, faces, bp).astype(np.float32),
+            "body_normal": point_normals(verts, faces, bp),
+            "body_transform": t_bp,
+            "body_gt_label": cut,
+            "verts_xyz": verts,
+            "verts_transform": transforms,
+            "scan_xyz": scan_xyz.astype(np.float32),
+            "scan_normal": scan_n.astype(np.float32),
+            "scan_label": np.r_[np.ones(len(surf.points)), np.full(n_skirt, 2)].astype(np.uint8),
+        }
+
+    rng = np.random.default_rng(seed)
+    for split, n in (("train", n_train), ("test", n_test)):
+        base = 0 if split == "train" else 100
+        recs = [
+            {"id": base + i, "sequence": "swing", "phase": float(2 * np.pi * i / max(n, 1) + rng.uniform(0, 0.3))}
+            for i in range(n)
+        ]
+        write_split(root, split, SYNTH_SUBJECT, recs, arrays, frames_per_shard=4)
+    return root
+
+
+_SESSION_SHARDS: dict[str, Path] = {}
+
+
+def session_synthetic_shards(tmp_path_factory: pytest.TempPathFactory, body) -> Path:  # type: ignore[no-untyped-def]
+    """The synthetic shards of this test session, written once (shared with tests/test_train.py). Read-only."""
+    if "default" not in _SESSION_SHARDS:
+        _SESSION_SHARDS["default"] = write_synthetic_shards(tmp_path_factory.mktemp("synthetic") / "shards", body)
+    return _SESSION_SHARDS["default"]
+
+
+@pytest.fixture(scope="session")
+def synthetic_shards(tmp_path_factory: pytest.TempPathFactory, body_model) -> Path:  # type: ignore[no-untyped-def]
+    return session_synthetic_shards(tmp_path_factory, body_model)
+
+
+# ------------------------------------------------------------------------------------------------- helpers
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> object:
+    """One intra-op thread per test (restored after; session fixtures are built outside it): these small ops run
+    fastest that way, and an oversubscribed CPU (parallel test runs) does not stall OpenMP barriers."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(autouse=True)
+def _no_grad() -> object:
+    """Forward passes here need no autograd (the one gradient check enables it locally)."""
+    with torch.no_grad():
+        yield
+
+
+def _batch(root: Path, ids: list[int], split: str = "train") -> dict[str, torch.Tensor]:
+    ds = FrameDataset(root, split, TRAIN_COLUMNS)
+    return collate([ds[i] for i in ids])
+
+
+def _model(root: Path, deform_only: bool = False, seed: int = 0) -> FreeCloth:
+    torch.manual_seed(seed)
+    return FreeCloth(ModelConfig.tiny(), SubjectConstants.load(root), deform_only=deform_only).eval()
+
+
+def _zero_residual_head(model: FreeCloth) -> None:
+    last = model.decoder.residual_head[-1].linear
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+
+
+# --------------------------------------------------------------------------------------------------- tests
+
+
+def test_forward_shapes_and_branch_counts_match_the_cut_map(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    batch = _batch(synthetic_shards, [0, 1])
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    counts = consts.counts()
+    n_gen = ModelConfig.tiny().generator.n_points
+    m = counts["unclothed"] + counts["deformed"] + n_gen
+    assert out.points.shape == out.normals.shape == (2, m, 3)
+    assert out.branch.shape == (m,)
+    assert int((out.branch == UNCLOTHED).sum()) == counts["unclothed"] > 0
+    assert int((out.branch == DEFORMED).sum()) == counts["deformed"] > 0
+    assert int((out.branch == GENERATED).sum()) == n_gen
+    assert model.branch_counts() == {
+        "unclothed": counts["unclothed"],
+        "deformed": counts["deformed"],
+        "generated": n_gen,
+    }
+    # branch order: unclothed, deformed, generated
+    assert torch.equal(out.branch, out.branch.sort().values)
+    assert out.residuals.shape == (2, consts.n_points, 3)
+    assert out.generated.shape == (2, n_gen, 3)
+    torch.testing.assert_close(out.normals.norm(dim=-1), torch.ones(2, m), atol=1e-5, rtol=0)
+    assert torch.isfinite(out.points).all()
+    # residuals are exactly zero outside the deformed region
+    not_deformed = consts.cutmap != DEFORMED
+    assert torch.count_nonzero(out.residuals[:, not_deformed]) == 0
+    assert torch.count_nonzero(out.residuals[:, ~not_deformed]) > 0
+
+
+def test_unclothed_points_equal_the_posed_body_points(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    ds = FrameDataset(synthetic_shards, "train")  # all columns: body_xyz is the posed mesh point (bary blend)
+    items = [ds[i] for i in (0, 3)]
+    batch = collate(items)
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    unclothed = out.branch_points(UNCLOTHED)
+    idx = torch.nonzero(consts.cutmap == UNCLOTHED).flatten()
+    # independent reference in float64 numpy: the barycentric blend of the posed vertices
+    faces = consts.faces.numpy()
+    corners = faces[consts.bp_face.numpy()[idx.numpy()]]
+    bary = consts.bp_bary.numpy()[idx.numpy()].astype(np.float64)
+    for b, item in enumerate(items):
+        ref = (item["verts_xyz"][corners].astype(np.float64) * bary[..., None]).sum(1)
+        np.testing.assert_allclose(unclothed[b].numpy(), ref, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(unclothed[b].numpy(), item["body_xyz"][idx.numpy()], atol=1e-6, rtol=0)
+    # bit-exact against the model's own blend, and independent of the networks' weights
+    other = _model(synthetic_shards, seed=7)
+    assert torch.equal(other(batch["verts_xyz"], batch["verts_transform"]).branch_points(UNCLOTHED), unclothed)
+
+
+def test_deformed_points_with_zero_residual_are_lbs_of_the_canonical_points(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    _zero_residual_head(model)
+    ds = FrameDataset(synthetic_shards, "train")
+    items = [ds[i] for i in (1, 2)]
+    batch = collate(items)
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    assert torch.count_nonzero(out.residuals) == 0
+    deformed = out.branch_points(DEFORMED).double().numpy()
+    idx = torch.nonzero(consts.cutmap == DEFORMED).flatten().numpy()
+    p_c = consts.bp_canonical.numpy()[idx].astype(np.float64)
+    for b, item in enumerate(items):
+        # the shards' per-point transforms come from pipeline.bodypoints.point_transforms (numpy, float64 blend)
+        t = item["body_transform"][idx].astype(np.float64)
+        ref = np.einsum("nij,nj->ni", t[:, :3, :3], p_c) + t[:, :3, 3]
+        np.testing.assert_allclose(deformed[b], ref, atol=2e-6, rtol=0)
+    # normals: the rotated canonical normal predicted by the decoder, unit length
+    torch.testing.assert_close(out.normals.norm(dim=-1), torch.ones_like(out.normals[..., 0]), atol=1e-5, rtol=0)
+
+
+def test_deformed_points_follow_the_residual_rotated_by_lbs(synthetic_shards: Path) -> None:
+    """x_d − T_i p_c = R_i r_c with the model's own (nonzero) residuals."""
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    ds = FrameDataset(synthetic_shards, "train")
+    item = ds[4]
+    batch = collate([item])
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    idx = torch.nonzero(consts.cutmap == DEFORMED).flatten().numpy()
+    t = item["body_transform"][idx].astype(np.float64)
+    p_c = consts.bp_canonical.numpy()[idx].astype(np.float64)
+    r_c = out.residuals[0].double().numpy()[idx]
+    assert np.abs(r_c).max() > 1e-5
+    ref = np.einsum("nij,nj->ni", t[:, :3, :3], p_c + r_c) + t[:, :3, 3]
+    np.testing.assert_allclose(out.branch_points(DEFORMED)[0].double().numpy(), ref, atol=2e-6, rtol=0)
+
+
+def test_generated_points_do_not_use_lbs(synthetic_shards: Path) -> None:
+    model = _model(synthetic_shards)
+    batch = _batch(synthetic_shards, [0, 2])
+    verts, transforms = batch["verts_xyz"], batch["verts_transform"].clone()
+    base = model(verts, transforms)
+    # (1) scramble the LBS transforms (random rotations + translations), same posed mesh: generated unchanged,
+    #     deformed and unclothed normals change
+    g = torch.Generator().manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(*transforms.shape[:2], 3, 3, generator=g))
+    scrambled = transforms.clone()
+    scrambled[..., :3, :3] = q @ transforms[..., :3, :3]
+    scrambled[..., :3, 3] += 0.3 * torch.randn(*transforms.shape[:2], 3, generator=g)
+    other = model(verts, scrambled)
+    assert torch.equal(other.generated, base.generated)
+    assert not torch.allclose(other.branch_points(DEFORMED), base.branch_points(DEFORMED), atol=1e-3)
+    # (2) no gradient path from the transforms to the generated points
+    with torch.enable_grad():
+        t = transforms.clone().requires_grad_(True)
+        out = model(verts, t)
+        (g_gen,) = torch.autograd.grad(out.generated.sum(), t, allow_unused=True, retain_graph=True)
+        (g_def,) = torch.autograd.grad(out.branch_points(DEFORMED).sum(), t)
+    assert g_gen is None or torch.count_nonzero(g_gen) == 0
+    assert torch.count_nonzero(g_def) > 0
+    # (3) but they do follow the posed body: move the leg vertices, the generated points change
+    moved = verts.clone()
+    moved[..., 0] += 0.05 * torch.sin(3 * verts[..., 2])
+    assert float((model(moved, transforms).generated - base.generated).abs().max()) > 1e-5
+    with torch.enable_grad():
+        v = verts.clone().requires_grad_(True)
+        (g_verts,) = torch.autograd.grad(model(v, transforms).generated.square().sum(), v)
+    assert torch.count_nonzero(g_verts) > 0
+
+
+def test_flip_condition_is_an_involution_that_swaps_sides() -> None:
+    assert [LEG_PARTS[i] for i in FLIP_SWAP] == [Part.UPPERLEG_R, Part.UPPERLEG_L, Part.LOWERLEG_R, Part.LOWERLEG_L]
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(3, 4, 10, 9, generator=g)
+    flip = torch.tensor([True, False, True])
+    once = flip_condition(cond, flip)
+    assert torch.equal(flip_condition(once, flip), cond)
+    assert torch.equal(once[1], cond[1])
+    # slot 0 (upper leg L) of a flipped row holds the mirrored upper leg R
+    expect = cond[0, 1].clone()
+    expect[:, [0, 3, 6]] *= -1
+    assert torch.equal(once[0, 0], expect)
+
+
+def test_flipped_generation_round_trip(synthetic_shards: Path) -> None:
+    model = _model(synthetic_shards)
+    batch = _batch(synthetic_shards, [0, 1, 2])
+    cond = model.condition(batch["verts_xyz"])
+    flip = torch.tensor([True, False, True])
+    xyz, nrm = model.generate(cond, flip)
+    # (a) against a from-scratch reference: mirror + swap, recompute the grouping from the mirrored canonical
+    #     points, generate, negate x back
+    enc, gen = model.part_encoder, model.generator
+    assert enc is not None and gen is not None
+    mirrored = flip_condition(cond)
+    ref_xyz, ref_nrm = gen(enc(mirrored, recompute_topology=True))
+    sign = torch.tensor([-1.0, 1.0, 1.0])
+    for b in (0, 2):
+        torch.testing.assert_close(xyz[b], ref_xyz[b] * sign, atol=2e-5, rtol=0)
+        torch.testing.assert_close(nrm[b], ref_nrm[b] * sign, atol=2e-5, rtol=0)
+    plain_xyz, _ = model.generate(cond)
+    torch.testing.assert_close(xyz[1], plain_xyz[1], atol=2e-5, rtol=0)
+    # (b) a mirror-symmetric body condition (right parts = mirrored left parts): the flipped garment is the mirror
+    #     image of the unflipped one
+    sym = cond.clone()
+    for p, q in enumerate(FLIP_SWAP):
+        if q < p:
+            sym[:, p] = sym[:, q] * torch.tensor([-1.0, 1, 1, -1, 1, 1, -1, 1, 1])
+    assert torch.equal(flip_condition(sym), sym)
+    sym_model = FreeCloth(ModelConfig.tiny(), _symmetric_legs(SubjectConstants.load(synthetic_shards))).eval()
+    sym = torch.cat([sym_model.condition(batch["verts_xyz"])[..., :3], sym[..., 3:]], dim=-1)
+    f_xyz, f_nrm = sym_model.generate(sym, torch.ones(3, dtype=torch.bool))
+    u_xyz, u_nrm = sym_model.generate(sym)
+    torch.testing.assert_close(f_xyz, u_xyz * sign, atol=2e-5, rtol=0)
+    torch.testing.assert_close(f_nrm, u_nrm * sign, atol=2e-5, rtol=0)
+
+
+def _symmetric_legs(consts: SubjectConstants) -> SubjectConstants:
+    """The same subject with right-leg condition points replaced by exact mirrors of the left ones (new body
+    points appended), so that the canonical condition is mirror-symmetric too."""
+    leg = consts.leg_ids.clone()
+    extra_c, extra_face, extra_bary, extra_normal = [], [], [], []
+    n = consts.n_points
+    for p, q in enumerate(FLIP_SWAP):
+        if q < p:
+            ids = leg[q]
+            extra_c.append(consts.bp_canonical[ids] * torch.tensor([-1.0, 1, 1]))
+            extra_face.append(consts.bp_face[ids])
+            extra_bary.append(consts.bp_bary[ids])
+            extra_normal.append(consts.bp_normal[ids])
+            leg[p] = torch.arange(n, n + len(ids))
+            n += len(ids)
+    return SubjectConstants(
+        canonical_vertices=consts.canonical_vertices,
+        faces=consts.faces,
+        bp_face=torch.cat([consts.bp_face, *extra_face]),
+        bp_bary=torch.cat([consts.bp_bary, *extra_bary]),
+        bp_canonical=torch.cat([consts.bp_canonical, *extra_c]),
+        bp_normal=torch.cat([consts.bp_normal, *extra_normal]),
+        cutmap=torch.cat([consts.cutmap, torch.full((n - consts.n_points,), 1)]),
+        leg_ids=leg,
+    )
+
+
+def test_flip_in_a_mixed_batch_matches_single_frames(synthetic_shards: Path) -> None:
+    model = _model(synthetic_shards)
+    batch = _batch(synthetic_shards, [0, 1, 2, 3])
+    flip = torch.tensor([True, False, False, True])
+    out = model(batch["verts_xyz"], batch["verts_transform"], flip)
+    for b in range(4):
+        one = model(batch["verts_xyz"][b : b + 1], batch["verts_transform"][b : b + 1], flip[b : b + 1])
+        torch.testing.assert_close(one.points[0], out.points[b], atol=2e-5, rtol=0)
+    # flipping changes only the generated branch
+    plain = model(batch["verts_xyz"], batch["verts_transform"])
+    assert torch.equal(plain.points[:, : -model.n_generated], out.points[:, : -model.n_generated])
+    assert not torch.allclose(plain.generated[0], out.generated[0], atol=1e-4)
+
+
+def test_deform_only_has_no_generator(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards, deform_only=True)
+    assert model.generator is None and model.part_encoder is None
+    assert not any(n.startswith(("generator", "part_encoder")) for n, _ in model.named_parameters())
+    counts = model.parameter_counts()
+    assert counts["generator"] == counts["part_encoder"] == 0
+    batch = _batch(synthetic_shards, [0, 1])
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    c = consts.counts()
+    assert out.points.shape == (2, consts.n_points, 3)
+    assert int((out.branch == GENERATED).sum()) == 0
+    assert int((out.branch == DEFORMED).sum()) == c["deformed"] + c["generated"]
+    # the generated region is deformed: it has residuals
+    assert torch.count_nonzero(out.residuals[:, consts.cutmap == GENERATED]) > 0
+    full = _model(synthetic_shards)
+    assert full.parameter_counts()["total"] > counts["total"]
+
+
+def test_predict_fps_to_n_points(synthetic_shards: Path) -> None:
+    model = _model(synthetic_shards).train()
+    batch = _batch(synthetic_shards, [0, 1], split="test")
+    full = model.predict(batch["verts_xyz"], batch["verts_transform"])
+    assert model.training  # restored
+    n = 500
+    out = model.predict(batch["verts_xyz"], batch["verts_transform"], n_points=n)
+    assert out.points.shape == out.normals.shape == (2, n, 3) and out.branch.shape == (2, n)
+    for b in range(2):
+        idx = ops.farthest_point_sample(full.points[b : b + 1], n)[0]
+        assert torch.equal(out.points[b], full.points[b, idx])
+        assert torch.equal(out.branch[b], full.branch[idx])
+    with pytest.raises(ValueError, match="n_points"):
+        model.predict(batch["verts_xyz"], batch["verts_transform"], n_points=10**7)
+
+
+def test_parameter_counts_agree_with_the_config(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    counts = model.parameter_counts()
+    ref = parameter_counts(ModelConfig.tiny(), n_vertices=consts.n_vertices)
+    for key in ("local_encoder", "decoder", "part_encoder", "generator", "garment_codes"):
+        assert counts[key] == ref[key], key
+    assert counts["networks"] == ref["total"]
+    assert counts["total"] == sum(p.numel() for p in model.parameters())
+    groups = model.module_groups()
+    assert sum(p.numel() for g in groups.values() for p in g) == counts["total"]
+    # garment codes: N(0, 0.01)
+    assert 0.005 < float(model.local_codes.std()) < 0.02
+
+
+def test_forward_is_gathers_and_mlps_only(synthetic_shards: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The grouping (FPS, ball query, kNN/three-NN) is computed once at construction, never in forward — with or
+    without flips."""
+    model = _model(synthetic_shards)
+    batch = _batch(synthetic_shards, [0, 1])
+    ref = model(batch["verts_xyz"], batch["verts_transform"], torch.tensor([True, False]))
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise AssertionError("grouping recomputed in forward")
+
+    for name in ("farthest_point_sample", "ball_query", "knn", "three_nn"):
+        monkeypatch.setattr(ops, name, boom)
+    out = model(batch["verts_xyz"], batch["verts_transform"], torch.tensor([True, False]))
+    assert torch.equal(out.points, ref.points)
+
+
+def test_no_generated_region_builds_no_generator(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    tight = dataclasses.replace(consts, cutmap=torch.where(consts.cutmap == GENERATED, DEFORMED, consts.cutmap))
+    model = FreeCloth(ModelConfig.tiny(), tight).eval()
+    assert model.generator is None and model.n_generated == 0
+    assert model.n_output_points == consts.n_points
+    # too few condition points for the part encoder's first grouping level: a clear error
+    few = dataclasses.replace(consts, leg_ids=consts.leg_ids[:, :8])
+    with pytest.raises(ArtifactError, match=r"leg_ids: 8 condition points per part.*leg_samples"):
+        FreeCloth(ModelConfig.tiny(), few)
+
+
+def test_subject_constants_errors_name_the_field(synthetic_shards: Path) -> None:
+    arrays = dict(np.load(synthetic_shards / "subject.npz"))
+    del arrays["leg_ids"]
+    with pytest.raises(ArtifactError, match="missing array 'leg_ids'"):
+        SubjectConstants.from_arrays(arrays, "x.npz")
+    arrays = dict(np.load(synthetic_shards / "subject.npz"))
+    arrays["cutmap"] = arrays["cutmap"][:-1]
+    with pytest.raises(ArtifactError, match="cutmap"):
+        SubjectConstants.from_arrays(arrays, "x.npz")
