@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 SUBJECT ?= demo-skirt
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo test lint bench fidelity clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,9 @@ bench: install
 	$(BIN)/python benchmarks/preprocess.py
 	$(BIN)/python benchmarks/loader.py
 	$(BIN)/python benchmarks/train_step.py
+
+fidelity: install  ## hybrid vs deform-only, same budget, on demo-longdress + demo-skirt (CPU, ~15 min)
+	$(BIN)/python benchmarks/fidelity.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache
