@@ -34,7 +34,7 @@ STATE = State()
 def _console(stderr: bool = False) -> Any:
     from rich.console import Console
 
-    return Console(stderr=stderr, quiet=STATE.verbosity < 0 and not stderr, soft_wrap=True)
+    return Console(stderr=stderr, soft_wrap=True)  # -q silences progress bars, never results
 
 
 @app.callback()
