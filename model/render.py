@@ -589,25 +589,20 @@ def render_mesh_normals(
     smooth: bool = True,
     normal_frame: NormalFrame = "view",
 ) -> RenderResult:
-    """Ray-cast normal map of a triangle mesh (trimesh + embreex), same frames and outputs as `render_points`.
+    """Ray-cast normal map of a triangle mesh (embreex), same frames and outputs as `render_points`.
 
     vertices: (V, 3) float object frame; faces: (F, 3) int. One ray per pixel centre, first hit (any facing).
     smooth: barycentric interpolation of area-weighted vertex normals (else flat face normals); normals come from the
-    shared helpers of `pipeline.geometry` (right-hand winding = outward). `pipeline.geometry.ray_cast` only serves its
-    axis-aligned orthographic cameras, so the general rays (pinhole, any view) are cast here.
+    shared helpers of `pipeline.geometry` (right-hand winding = outward); rays go through `pipeline.geometry.RayCaster`.
     Returns `RenderResult` with `index` = face id (-1 where the ray misses); CPU tensors.
     """
-    import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
-
-    from pipeline.geometry import barycentric_interpolate, face_normals, normalize, vertex_normals
+    from pipeline.geometry import RayCaster, barycentric_interpolate, face_normals, normalize, vertex_normals
 
     v = np.asarray(vertices.detach().cpu() if isinstance(vertices, torch.Tensor) else vertices, dtype=np.float64)
     f = np.asarray(faces.detach().cpu() if isinstance(faces, torch.Tensor) else faces, dtype=np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"vertices and faces must be (V, 3) and (F, 3), got {v.shape} and {f.shape}")
-    mesh = trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False)
-    intersector = RayMeshIntersector(mesh)
+    caster = RayCaster(v, f)
     vn = vertex_normals(v, f) if smooth else None
     fn = None if smooth else face_normals(v, f)
     views = [view] if isinstance(view, str | int | float) else list(view)
@@ -618,12 +613,12 @@ def render_mesh_normals(
         m, b = camera.world_to_camera(vw)
         origins = (o_cam - b) @ m  # X = M^T (X_cam - b)
         dirs = d_cam @ m
-        tri, ray, loc = intersector.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
-        tri = np.asarray(tri, dtype=np.int64)
-        ray = np.asarray(ray, dtype=np.int64)
-        loc = np.asarray(loc, dtype=np.float64).reshape(-1, 3)
+        face, bary_all = caster.cast_rays(origins, dirs)
+        ray = np.flatnonzero(face >= 0)
+        tri = face[ray].astype(np.int64)
+        bary = bary_all[ray].astype(np.float64)
+        loc = np.einsum("kj,kji->ki", bary, v[f[tri]])
         if vn is not None:
-            bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], loc) if len(tri) else np.zeros((0, 3))
             nrm = normalize(barycentric_interpolate(vn, f, tri, bary).astype(np.float64))
         else:
             nrm = fn[tri].astype(np.float64)  # type: ignore[index]

@@ -161,7 +161,7 @@ def skin_along_normals(
     this keeps body points right under the edge of a near-body garment (neckline, sleeve, hem of a top) as covered.
     Returns (N,) bool.
     """
-    from .render import RayCaster
+    from .geometry import RayCaster
 
     p = np.asarray(points, dtype=np.float64)
     n = normalize(np.asarray(normals, dtype=np.float64))

@@ -13,6 +13,8 @@ from typing import Literal
 
 import numpy as np
 
+from .errors import FreeclothError
+
 View = Literal["front", "back"]
 
 
@@ -213,66 +215,74 @@ class RayHits:
 
 
 def ray_cast(vertices: np.ndarray, faces: np.ndarray, camera: OrthoCamera) -> RayHits:
-    """Cast one orthographic ray per pixel centre and keep the first hit (trimesh + embreex).
+    """Cast one orthographic ray per pixel centre and keep the first hit (embreex via `RayCaster`).
 
-    vertices: (V, 3), faces: (F, 3) int. Hit points are recomputed in float64 from the ray and the hit face's plane,
-    so they lie exactly on the mesh (embree works in float32).
+    vertices: (V, 3), faces: (F, 3) int. Hit points are the barycentric blend of the hit face's corners in float64,
+    so they lie on the mesh.
     """
-    import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
-
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    mesh = trimesh.Trimesh(v, f, process=False, validate=False)
     h, w = camera.height, camera.width
     rows, cols = np.divmod(np.arange(h * w), w)
-    origins = camera.pixel_centers(rows, cols)
-    direction = np.array([0.0, camera.direction_y, 0.0])
-    directions = np.broadcast_to(direction, origins.shape)
-    _, index_ray, index_tri = RayMeshIntersector(mesh).intersects_location(origins, directions, multiple_hits=False)
-    order = np.argsort(index_ray, kind="stable")
-    index_ray, index_tri = index_ray[order], index_tri[order]
-
-    tri = v[f[index_tri]]  # (K, 3, 3)
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    o = origins[index_ray]
-    denom = normal[:, 1] * direction[1]
-    t = np.einsum("ij,ij->i", tri[:, 0] - o, normal) / np.where(np.abs(denom) > 0, denom, 1.0)
-    hit = o + t[:, None] * direction
-    bary = _triangle_barycentrics(hit, tri)
-
-    mask = np.zeros(h * w, dtype=bool)
-    mask[index_ray] = True
+    face, bary = RayCaster(v, f).cast(camera.pixel_centers(rows, cols), np.array([0.0, camera.direction_y, 0.0]))
+    hit = face >= 0
+    tri = v[f[face[hit]]]  # (K, 3, 3)
     points = np.zeros((h * w, 3), dtype=np.float32)
-    points[index_ray] = hit
-    face = np.full(h * w, -1, dtype=np.int32)
-    face[index_ray] = index_tri
-    bary_img = np.zeros((h * w, 3), dtype=np.float32)
-    bary_img[index_ray] = bary
-    normal_img = np.zeros((h * w, 3), dtype=np.float32)
-    normal_img[index_ray] = normalize(normal)
+    points[hit] = np.einsum("kj,kji->ki", bary[hit].astype(np.float64), tri)
+    normal = np.zeros((h * w, 3), dtype=np.float32)
+    normal[hit] = normalize(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     return RayHits(
-        mask.reshape(h, w),
+        hit.reshape(h, w),
         points.reshape(h, w, 3),
         face.reshape(h, w),
-        bary_img.reshape(h, w, 3),
-        normal_img.reshape(h, w, 3),
+        bary.reshape(h, w, 3),
+        normal.reshape(h, w, 3),
     )
 
 
-def _triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """points: (K, 3), tri: (K, 3, 3) -> (K, 3) float64 barycentrics of each point's projection onto its triangle's
-    plane, clamped to the triangle and renormalised."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, points - a
-    d00 = np.einsum("ij,ij->i", v0, v0)
-    d01 = np.einsum("ij,ij->i", v0, v1)
-    d11 = np.einsum("ij,ij->i", v1, v1)
-    d20 = np.einsum("ij,ij->i", v2, v0)
-    d21 = np.einsum("ij,ij->i", v2, v1)
-    den = d00 * d11 - d01 * d01
-    den = np.where(np.abs(den) > 0, den, 1.0)
-    wv = (d11 * d20 - d01 * d21) / den
-    ww = (d00 * d21 - d01 * d20) / den
-    bary = np.clip(np.stack([1.0 - wv - ww, wv, ww], axis=1), 0.0, None)
-    return bary / np.maximum(bary.sum(axis=1, keepdims=True), 1e-30)
+class RayCaster:
+    """First-hit ray casting against one triangle mesh with embreex; build once, cast many views.
+
+    vertices: (V, 3) float; faces: (F, 3) int. The mesh is recentred before it goes to embree (float32) for precision.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        f = np.ascontiguousarray(np.asarray(faces).reshape(-1, 3), dtype=np.int32)
+        if len(f) == 0:
+            raise FreeclothError("ray cast: faces: the mesh has no triangles")
+        if f.min() < 0 or f.max() >= len(v):
+            raise FreeclothError(f"ray cast: faces: index out of range for {len(v)} vertices")
+        self.vertices = v
+        self.faces = f.astype(np.int64)
+        self.shift = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        self._scene = rtcore_scene.EmbreeScene()
+        self._mesh = TriangleMesh(
+            scene=self._scene, vertices=np.ascontiguousarray(v - self.shift, dtype=np.float32), indices=f
+        )
+
+    def cast(self, origins: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """origins: (R, 3) float; direction: (3,) one direction for all rays -> (face (R,) int32, -1 on a miss;
+        bary (R, 3) float32 barycentrics of the hit in its face, 0 on a miss)."""
+        d = np.asarray(direction, dtype=np.float64).reshape(3)
+        return self.cast_rays(origins, np.broadcast_to(d, np.shape(origins)))
+
+    def cast_rays(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """origins, directions: (R, 3) float (directions need not be unit) -> (face (R,) int32, -1 on a miss;
+        bary (R, 3) float32 barycentrics of the first hit in its face, 0 on a miss)."""
+        o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64) - self.shift, dtype=np.float32)
+        d = np.asarray(directions, dtype=np.float64).reshape(o.shape)
+        d = np.ascontiguousarray(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-30), dtype=np.float32)
+        res = self._scene.run(o, d, output=1)
+        face = np.asarray(res["primID"], dtype=np.int32).copy()
+        hit = np.nonzero(face >= 0)[0]
+        face[face < 0] = -1
+        u = np.asarray(res["u"], dtype=np.float32)[hit]
+        w = np.asarray(res["v"], dtype=np.float32)[hit]
+        b = np.clip(np.stack([1.0 - u - w, u, w], axis=1), 0.0, None)
+        bary = np.zeros((len(face), 3), dtype=np.float32)
+        bary[hit] = b / np.maximum(b.sum(axis=1, keepdims=True), 1e-30)
+        return face, bary

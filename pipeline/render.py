@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from .errors import FreeclothError
-from .geometry import OrthoCamera, normalize, ortho_camera, vertex_normals
+from .geometry import OrthoCamera, RayCaster, normalize, ortho_camera, vertex_normals
 
 VIEWS = ("front", "back")
 DEFAULT_MARGIN = 0.05
@@ -105,54 +105,6 @@ def frame_cameras(
 # Ray casting
 
 
-class RayCaster:
-    """First-hit ray casting against one triangle mesh with embreex; build once, cast many views.
-
-    vertices: (V, 3) float; faces: (F, 3) int. The mesh is recentred before it goes to embree (float32) for precision.
-    """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
-        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-        f = np.ascontiguousarray(np.asarray(faces).reshape(-1, 3), dtype=np.int32)
-        if len(f) == 0:
-            raise FreeclothError("render: scan_faces: the mesh has no triangles")
-        if f.min() < 0 or f.max() >= len(v):
-            raise FreeclothError(f"render: scan_faces: index out of range for {len(v)} vertices")
-        self.vertices = v
-        self.faces = f.astype(np.int64)
-        self.shift = 0.5 * (v.min(axis=0) + v.max(axis=0))
-        self._scene = rtcore_scene.EmbreeScene()
-        self._mesh = TriangleMesh(
-            scene=self._scene, vertices=np.ascontiguousarray(v - self.shift, dtype=np.float32), indices=f
-        )
-
-    def cast(self, origins: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """origins: (R, 3) float; direction: (3,) one direction for all rays -> (face (R,) int32, -1 on a miss;
-        bary (R, 3) float32 barycentrics of the hit in its face, 0 on a miss)."""
-        d = np.asarray(direction, dtype=np.float64).reshape(3)
-        return self.cast_rays(origins, np.broadcast_to(d, np.shape(origins)))
-
-    def cast_rays(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """origins, directions: (R, 3) float (directions need not be unit) -> (face (R,) int32, -1 on a miss;
-        bary (R, 3) float32 barycentrics of the first hit in its face, 0 on a miss)."""
-        o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64) - self.shift, dtype=np.float32)
-        d = np.asarray(directions, dtype=np.float64).reshape(o.shape)
-        d = np.ascontiguousarray(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-30), dtype=np.float32)
-        res = self._scene.run(o, d, output=1)
-        face = np.asarray(res["primID"], dtype=np.int32).copy()
-        hit = np.nonzero(face >= 0)[0]
-        face[face < 0] = -1
-        u = np.asarray(res["u"], dtype=np.float32)[hit]
-        w = np.asarray(res["v"], dtype=np.float32)[hit]
-        b = np.clip(np.stack([1.0 - u - w, u, w], axis=1), 0.0, None)
-        bary = np.zeros((len(face), 3), dtype=np.float32)
-        bary[hit] = b / np.maximum(b.sum(axis=1, keepdims=True), 1e-30)
-        return face, bary
-
-
 def cast_view(
     caster: RayCaster,
     camera: OrthoCamera,
@@ -231,6 +183,8 @@ def render_views(
     if f.ndim != 2 or f.shape[1] != 3:
         raise FreeclothError(f"render: scan_faces: expected (F, 3), got {f.shape}")
     cams = dict(cameras) if cameras is not None else frame_cameras(v, resolution, views, margin)
+    if len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+        raise FreeclothError(f"render: scan_faces: empty or index out of range for {len(v)} vertices")
     caster = RayCaster(v, f)
     vn = vertex_normals(caster.vertices, caster.faces) if smooth_normals else None
     out: dict[str, dict[str, Any]] = {}
