@@ -115,6 +115,14 @@ def test_cli_warm_run_inspect_verify(demo_pipeline) -> None:
     png = Path(r.stdout.strip().splitlines()[-1].split(": ", 1)[1])
     assert png.is_file() and png.read_bytes()[:4] == b"\x89PNG"
     assert _cli(["inspect", "--verify"], cache, manifests).returncode == 0
+    for target in ("test-skirt/frames", "test-skirt/shards"):  # the stage's own PNG / one made on demand
+        r = _cli(["inspect", target, "--viz"], cache, manifests)
+        assert r.returncode == 0, r.stderr
+        png = Path(r.stdout.strip().split(": ", 1)[1])
+        assert png.is_file() and png.read_bytes()[:4] == b"\x89PNG"
+    r = _cli(["inspect", "test-skirt/frames", "--json"], cache, manifests)
+    info = json.loads(r.stdout)
+    assert info["manifest"]["stats"]["frames"] == 8 and "contact.png" in info["images"]
 
 
 def test_verify_names_a_tampered_file(demo_pipeline, tmp_path) -> None:
