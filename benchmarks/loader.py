@@ -1,11 +1,16 @@
 """Loader benchmark: our Parquet shards vs the official FreeCloth/POP layout (one npz per frame, np.load per item).
 
 Both read the same frames of a demo subject's `shards` artifact (built first if missing), both warm in the page cache.
-The npz baseline holds what a ReSynth frame file holds (body_verts, vtransf, scan_pc, scan_n, posmap256, posmap128)
-and its dataset converts every array to a torch tensor per item, as the official loader does; ours reads only the
-columns the model needs (TRAIN_COLUMNS) or everything (ALL), optionally with the per-worker decoded-frame cache
-(steady state over epochs: the first epoch decodes, later ones do not).
-Prints frames/s, MB/s, time to first batch and ratios.
+The npz files hold what a ReSynth frame file holds (body_verts, vtransf, scan_pc, scan_n, posmap256, posmap128).
+Two baselines:
+- "official": np.load plus the per-item work of FreeCloth's ReSynth dataset (its public code, read for the facts):
+  posed and canonical body points and face normals from (face id, barycentrics), the per-point LBS transform as the
+  barycentric blend of vtransf, and 4 x 2048 condition points sampled afresh on the leg parts of the posed and
+  canonical meshes; everything the model consumes for one frame.
+- "np.load only": the bare file read + torch conversion (a lower bound for any npz layout).
+Ours delivers the same per-frame information precomputed: the body-point table (xyz, normal, transform) + vertices
++ scan ("ALL"), or just what the model reads when it blends transforms on the device ("TRAIN_COLUMNS"); optionally
+with the per-worker decoded-frame cache (steady state over epochs). Prints frames/s, first batch and ratios.
 
 Run: .venv/bin/python benchmarks/loader.py [--subject demo-skirt] [--epochs 3]
 """
@@ -48,6 +53,61 @@ class NpzPerFrame(Dataset):
             "scan_n": torch.tensor(dd["scan_n"]).float(),
             "posmap256": torch.tensor(dd["posmap256"]).float().permute(2, 0, 1),
             "posmap128": torch.tensor(dd["posmap128"]).float().permute(2, 0, 1),
+        }
+
+
+class OfficialPerItem(NpzPerFrame):
+    """np.load + the per-item derivations of the official ReSynth dataset (see the module docstring)."""
+
+    def __init__(self, files: list[Path], sub: dict[str, np.ndarray], seed: int = 0):
+        super().__init__(files)
+        self.faces = torch.from_numpy(sub["faces"].astype(np.int64))
+        self.cano = torch.from_numpy(sub["canonical_vertices"])
+        keep = sub["cutmap"] < 2  # the official dataset samples the unclothed + deformed regions on the body
+        self.face_id = torch.from_numpy(sub["bp_face"][keep].astype(np.int64))
+        self.bary = torch.from_numpy(sub["bp_bary"][keep])
+        from pipeline.parts import LEG_PARTS
+
+        face_part = sub["vertex_parts"][sub["faces"]].max(axis=1)  # a face's part: any of its corners' (legs)
+        self.leg_faces = [torch.from_numpy(np.flatnonzero(face_part == int(p))) for p in LEG_PARTS]
+        self.gen = torch.Generator().manual_seed(seed)
+
+    @staticmethod
+    def _points(verts: torch.Tensor, faces: torch.Tensor, face_id: torch.Tensor, bary: torch.Tensor):
+        tri = verts[faces[face_id]]  # (P, 3, 3)
+        n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        return torch.einsum("pk,pkc->pc", bary, tri), torch.nn.functional.normalize(n, dim=-1)
+
+    def _sample(self, verts: torch.Tensor, faces: torch.Tensor, n: int):
+        tri = verts[faces]
+        area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=-1)
+        fid = torch.multinomial(area, n, replacement=True, generator=self.gen)
+        u, v = torch.rand(n, generator=self.gen), torch.rand(n, generator=self.gen)
+        flip = u + v > 1
+        u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
+        return fid, torch.stack([1 - u - v, u, v], dim=1)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        dd = np.load(self.files[i])
+        body_verts = torch.tensor(dd["body_verts"]).float()
+        posed_pc, _ = self._points(body_verts, self.faces, self.face_id, self.bary)
+        cano_pc, cano_nml = self._points(self.cano, self.faces, self.face_id, self.bary)
+        vtransf = torch.tensor(dd["vtransf"]).float()
+        transf = torch.einsum("pijk,pi->pjk", vtransf[self.faces[self.face_id]], self.bary)
+        cond = []
+        for lf in self.leg_faces:
+            fid, b = self._sample(body_verts, self.faces[lf], 2048)
+            p_pc, p_nml = self._points(body_verts, self.faces[lf], fid, b)
+            c_pc, _ = self._points(self.cano, self.faces[lf], fid, b)
+            cond.append(torch.cat([c_pc, p_pc, p_nml], dim=-1))
+        return {
+            "frame": i,
+            "body_verts": body_verts,
+            "transf": transf,
+            "body_pc": torch.cat([posed_pc, cano_pc, cano_nml], dim=-1),
+            "gen_cond_pc": torch.stack(cond),
+            "clothed_pc": torch.tensor(dd["scan_pc"]).float(),
+            "clothed_nml": torch.tensor(dd["scan_n"]).float(),
         }
 
 
@@ -113,32 +173,34 @@ def main() -> None:
         files = write_official(Path(tmp), train, sub["bp_pixel"])
         mb_npz = sum(p.stat().st_size for p in files) / 1e6
         print(f"on disk: Parquet (all tables) {mb_pq:.1f} MB, official npz {mb_npz:.1f} MB")
+        official = OfficialPerItem(files, load_npz(root / "subject.npz"))
         base = NpzPerFrame(files)
         sets = {
-            "parquet TRAIN_COLUMNS": FrameDataset(root, "train", TRAIN_COLUMNS),
-            "parquet ALL columns": FrameDataset(root, "train", COLUMNS),
-            "parquet TRAIN + cache": FrameDataset(root, "train", TRAIN_COLUMNS, cache_mb=2048),
+            "TRAIN_COLUMNS": FrameDataset(root, "train", TRAIN_COLUMNS),
+            "ALL columns": FrameDataset(root, "train", COLUMNS),
+            "TRAIN + frame cache": FrameDataset(root, "train", TRAIN_COLUMNS, cache_mb=2048),
         }
-        for ds in (base, *sets.values()):  # warm the page cache for every reader
+        for ds in (official, base, *sets.values()):  # warm the page cache for every reader
             for i in range(len(ds)):
                 ds[i]
         rows = {}
         for workers in (0, 2):
-            fb, tb, mbb = measure(base, npz_collate, workers, args.epochs)
-            rows[("npz", workers)] = (fb, tb)
-            print(
-                f"[workers {workers}] official npz         : {fb:7.1f} frames/s {fb * mbb:7.0f} MB/s  "
-                f"first batch {tb * 1e3:6.0f} ms  ({mbb:.2f} MB/frame)"
-            )
+            fo, to, _ = measure(official, npz_collate, workers, args.epochs)
+            fb, tb, _ = measure(base, npz_collate, workers, args.epochs)
+            rows[("npz", workers)] = (fo, to)
+            w = f"[workers {workers}]"
+            print(f"{w} official (npz + per-item work)  : {fo:7.1f} frames/s  first batch {to * 1e3:5.0f} ms")
+            print(f"{w} npz np.load only               : {fb:7.1f} frames/s  first batch {tb * 1e3:5.0f} ms")
             for name, ds in sets.items():
                 f, t, mb = measure(ds, collate, workers, args.epochs)
                 print(
-                    f"[workers {workers}] {name:21s}: {f:7.1f} frames/s {f * mb:7.0f} MB/s  "
-                    f"first batch {t * 1e3:6.0f} ms  ({mb:.2f} MB/frame)  ratio {f / fb:5.2f}x"
+                    f"[workers {workers}] parquet {name:22s}: {f:7.1f} frames/s  first batch {t * 1e3:5.0f} ms  "
+                    f"({mb:.2f} MB/frame)  vs official {f / fo:5.2f}x, vs np.load only {f / fb:5.2f}x"
                 )
         st = FrameStream(root, "train", shuffle=True, seed=0, columns=TRAIN_COLUMNS)
         f, t, _ = measure(st, collate, 0, args.epochs)
-        print(f"[workers 0] parquet stream (shuffled) : {f:7.1f} frames/s  ratio {f / rows[('npz', 0)][0]:5.2f}x")
+        ratio = f / rows[("npz", 0)][0]
+        print(f"[workers 0] parquet stream (shuffled)        : {f:7.1f} frames/s  vs official {ratio:5.2f}x")
 
 
 if __name__ == "__main__":

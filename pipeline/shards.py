@@ -8,8 +8,8 @@ Layout of the artifact (per split ``train``/``test``)::
     <split>/verts-<k>.parquet        one row per body vertex per frame: frame, xyz, transform (3x4)
     <split>/scan-<k>.parquet         one row per GT scan point per frame: frame, xyz, normal, label
 
-Row group ``g`` of ``body-<k>``, ``verts-<k>`` and ``scan-<k>`` hold the same frame. Float leaves are zstd with
-byte-stream split (set on the leaf path, e.g. ``xyz.list.element``: the bare column name is silently ignored). Any
+Row group ``g`` of ``body-<k>``, ``verts-<k>`` and ``scan-<k>`` hold the same frame. Float leaves are zstd (scan: lz4)
+with byte-stream split (set on the leaf path, e.g. ``xyz.list.element``: the bare column name is silently ignored). Any
 Parquet reader (pyarrow, DuckDB, Polars) reads them with no freecloth code.
 """
 
@@ -27,6 +27,9 @@ from .io import fsync_dir
 
 SCHEMA_VERSION = "1"
 TABLES = ("body", "verts", "scan")
+# Scan floats barely compress (0.86 vs 0.96 MB/frame with zstd) but zstd costs ~1.6x the decode time of lz4 on
+# them; body and vertex transforms compress 3x, so they keep zstd.
+CODECS = {"body": "zstd", "verts": "zstd", "scan": "lz4"}
 FLOAT_COLUMNS = {"body": ("xyz", "normal", "transform"), "verts": ("xyz", "transform"), "scan": ("xyz", "normal")}
 
 
@@ -88,8 +91,8 @@ def writer(path: Path, table: str, subject: str) -> pq.ParquetWriter:
     return pq.ParquetWriter(
         path,
         table_schema(table, subject),
-        compression="zstd",
-        compression_level=3,
+        compression=CODECS[table],
+        compression_level=3 if CODECS[table] == "zstd" else None,
         use_dictionary=["frame", "gt_label", "label"],
         column_encoding={leaf: "BYTE_STREAM_SPLIT" for leaf in leaves},
         write_statistics=["frame"],

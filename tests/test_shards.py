@@ -71,6 +71,8 @@ def test_layout_one_frame_per_row_group(shard_root: Path) -> None:
     col = f.metadata.row_group(0).column(1)
     assert col.path_in_schema == "xyz.list.element"
     assert "BYTE_STREAM_SPLIT" in str(col.encodings) and col.compression == "ZSTD"
+    scan = pq.ParquetFile(shard_root / "train" / "scan-000.parquet").metadata.row_group(0).column(1)
+    assert scan.path_in_schema == "xyz.list.element" and scan.compression == "LZ4"
     kv = f.schema_arrow.metadata
     assert kv[b"freecloth.schema_version"] == SCHEMA_VERSION.encode()
 
