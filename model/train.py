@@ -55,7 +55,7 @@ RUN_CONFIG = "config.json"
 CHECKPOINT_FORMAT = 1
 ABLATIONS = ("deform-only",)
 # Fields a resumed run may change: they do not alter the computation.
-RESUME_MUTABLE = frozenset({"epochs", "num_workers", "device", "checkpoint_every", "log_every"})
+RESUME_MUTABLE = frozenset({"epochs", "num_workers", "device", "checkpoint_every", "log_every", "data_cache_mb"})
 
 
 # ---------------------------------------------------------------------------------------------------------- config
@@ -113,6 +113,9 @@ class TrainConfig(_Strict):
     amp: bool = True  # CUDA only; geometry and losses stay float32
     amp_dtype: Literal["float16", "bfloat16"] = "float16"
     num_workers: int = Field(0, ge=0)
+    # decoded frames kept per loader process (LRU): epochs after the first skip the Parquet decode (50x faster reads
+    # in benchmarks/loader.py); it changes no result, only speed
+    data_cache_mb: float = Field(4096, ge=0)
     checkpoint_every: int = Field(1000, ge=0)  # steps; 0 = only at the end
     log_every: int = Field(10, ge=1)  # steps between metrics.jsonl rows
 
@@ -454,7 +457,7 @@ def train(
             raise FreeclothError(f"{ckpt_path}: cannot resume with a different config: {', '.join(changed)}")
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    dataset = FrameDataset(shards_dir, "train", TRAIN_COLUMNS)
+    dataset = FrameDataset(shards_dir, "train", TRAIN_COLUMNS, cache_mb=cfg.data_cache_mb)
     n_frames = len(dataset)
     model = build_model(cfg, shards_dir, device)
     needs_pair = model.generator is not None  # the part encoder's global PointNet has BatchNorm over the batch
