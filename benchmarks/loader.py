@@ -8,9 +8,11 @@ Two baselines:
   barycentric blend of vtransf, and 4 x 2048 condition points sampled afresh on the leg parts of the posed and
   canonical meshes; everything the model consumes for one frame.
 - "np.load only": the bare file read + torch conversion (a lower bound for any npz layout).
-Ours delivers the same per-frame information precomputed: the body-point table (xyz, normal, transform) + vertices
-+ scan ("ALL"), or just what the model reads when it blends transforms on the device ("TRAIN_COLUMNS"); optionally
-with the per-worker decoded-frame cache (steady state over epochs). Prints frames/s, first batch and ratios.
+Ours delivers the same per-frame information: "training read" is what `freecloth train` reads (the scan table plus
+the in-memory per-frame bones; vertices, their transforms, body points and condition points are derived on the
+device), optionally with the per-worker decoded-frame cache (steady state over epochs); "verts + scan" reads the
+per-vertex table too (ReSynth subjects, which have no bones); "ALL" reads every table. Prints frames/s, first batch
+and ratios.
 
 Run: .venv/bin/python benchmarks/loader.py [--subject demo-skirt] [--epochs 3]
 """
@@ -27,7 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
-from model.data import COLUMNS, TRAIN_COLUMNS, FrameDataset, FrameStream, ShardReader, collate
+from model.data import COLUMNS, TRAIN_COLUMNS, FrameDataset, FrameStream, ShardReader, collate, train_columns
 from pipeline.engine import Cache
 from pipeline.io import load_npz
 from pipeline.stages import PIPELINE
@@ -167,6 +169,7 @@ def main() -> None:
     root = res["shards"].artifact.path
     sub = load_npz(root / "subject.npz")
     train = ShardReader(root, "train", TRAIN_COLUMNS)
+    train_cols = train_columns(root)
     print(f"subject {args.subject}: {len(train)} train frames, shards {root}")
     mb_pq = sum(p.stat().st_size for p in (root / "train").glob("*.parquet")) / 1e6
     with tempfile.TemporaryDirectory() as tmp:
@@ -176,9 +179,10 @@ def main() -> None:
         official = OfficialPerItem(files, load_npz(root / "subject.npz"))
         base = NpzPerFrame(files)
         sets = {
-            "TRAIN_COLUMNS": FrameDataset(root, "train", TRAIN_COLUMNS),
+            "training read": FrameDataset(root, "train", train_cols),
+            "training read + cache": FrameDataset(root, "train", train_cols, cache_mb=2048),
+            "verts + scan": FrameDataset(root, "train", TRAIN_COLUMNS),
             "ALL columns": FrameDataset(root, "train", COLUMNS),
-            "TRAIN + frame cache": FrameDataset(root, "train", TRAIN_COLUMNS, cache_mb=2048),
         }
         for ds in (official, base, *sets.values()):  # warm the page cache for every reader
             for i in range(len(ds)):
@@ -197,7 +201,7 @@ def main() -> None:
                     f"[workers {workers}] parquet {name:22s}: {f:7.1f} frames/s  first batch {t * 1e3:5.0f} ms  "
                     f"({mb:.2f} MB/frame)  vs official {f / fo:5.2f}x, vs np.load only {f / fb:5.2f}x"
                 )
-        st = FrameStream(root, "train", shuffle=True, seed=0, columns=TRAIN_COLUMNS)
+        st = FrameStream(root, "train", shuffle=True, seed=0, columns=train_cols)
         f, t, _ = measure(st, collate, 0, args.epochs)
         ratio = f / rows[("npz", 0)][0]
         print(f"[workers 0] parquet stream (shuffled)        : {f:7.1f} frames/s  vs official {ratio:5.2f}x")

@@ -31,6 +31,9 @@ COLUMNS = {
     "scan": ("xyz", "normal", "label"),
 }
 TRAIN_COLUMNS = {"verts": ("xyz", "transform"), "scan": ("xyz", "normal")}
+# With per-frame bones (parametric bodies) the vertices are skinned on the training device (`skin_vertices`), so the
+# only per-point table read per step is the scan.
+TRAIN_COLUMNS_BONES = {"scan": ("xyz", "normal")}
 WIDTHS = {"xyz": (3,), "normal": (3,), "transform": (3, 4)}
 
 
@@ -72,6 +75,12 @@ class ShardReader:
         self.frame_ids = ft["frame"].to_numpy()
         self.sequences = ft["sequence"].to_pylist()
         self.poses = ft["pose"].combine_chunks().flatten().to_numpy().reshape(len(ft), -1)
+        # per-frame LBS bone transforms (parametric bodies only): tiny, so held in memory and served with every item
+        self.bones = (
+            ft["bones"].combine_chunks().flatten().to_numpy().reshape(len(ft), -1, 3, 4)
+            if "bones" in ft.column_names
+            else None
+        )
         self.shard = ft["shard"].to_numpy().astype(np.int64)
         self.row_group = ft["row_group"].to_numpy().astype(np.int64)
         for k in np.unique(self.shard):
@@ -117,6 +126,8 @@ class ShardReader:
     def _read(self, i: int) -> dict[str, Any]:
         k, g = int(self.shard[i]), int(self.row_group[i])
         out: dict[str, Any] = {"frame": int(self.frame_ids[i]), "pose": self.poses[i]}
+        if self.bones is not None:
+            out["bones"] = self.bones[i]
         for t in self.tables:
             path = self._path(t, k)
             try:
@@ -198,6 +209,39 @@ def collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
         else:
             out[k] = torch.tensor([it[k] for it in items])
     return out
+
+
+def train_columns(root: Path | str, split: str = "train") -> dict[str, tuple[str, ...]]:
+    """The columns training reads: the scan only when the shards carry bones and skinning weights, else also the
+    per-vertex table."""
+    root = Path(root)
+    names = pq.read_schema(root / split / "frames.parquet").names
+    with np.load(root / "subject.npz") as z:
+        has_skin = "skin_indices" in z.files and "skin_weights" in z.files
+    return dict(TRAIN_COLUMNS_BONES if "bones" in names and has_skin else TRAIN_COLUMNS)
+
+
+def dense_skin_weights(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int) -> torch.Tensor:
+    """(V, K) bone indices + weights -> (V, J) dense float32 weights (duplicate indices add up)."""
+    idx = torch.from_numpy(np.asarray(skin_indices, np.int64))
+    w = torch.from_numpy(np.asarray(skin_weights, np.float32))
+    rows = torch.arange(len(idx))[:, None].expand_as(idx)
+    return torch.zeros(len(idx), n_bones).index_put_((rows, idx), w, accumulate=True)
+
+
+def skin_vertices(
+    bones: torch.Tensor, weights: torch.Tensor, canonical: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Linear blend skinning on any device: per-vertex transforms and posed vertices from bone transforms.
+
+    bones: (B, J, 3, 4); weights: (V, J) dense (`dense_skin_weights`; one matmul beats a (B, V, K, 3, 4) gather
+    ~10x on CPU); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4), T_i = sum_j w_ij bones_j,
+    x_i = T_i [c_i, 1].
+    """
+    b, j = bones.shape[:2]
+    t = (weights @ bones.reshape(b, j, 12)).reshape(b, -1, 3, 4)
+    xyz = (t[..., :3] @ canonical[None, :, :, None]).squeeze(-1) + t[..., 3]
+    return xyz, t
 
 
 def load_subject_constants(root: Path | str) -> dict[str, np.ndarray]:

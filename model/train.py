@@ -45,7 +45,7 @@ from pipeline.errors import ArtifactError, FreeclothError
 from pipeline.io import read_json, write_json
 
 from .config import ModelConfig, model_config
-from .data import TRAIN_COLUMNS, FrameDataset, collate
+from .data import FrameDataset, collate, dense_skin_weights, load_subject_constants, skin_vertices, train_columns
 from .freecloth import FreeCloth, FreeClothOutput, SubjectConstants
 from .losses import LossWeights, code_loss, collision_loss, reconstruction_losses, residual_loss
 
@@ -457,7 +457,16 @@ def train(
             raise FreeclothError(f"{ckpt_path}: cannot resume with a different config: {', '.join(changed)}")
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    dataset = FrameDataset(shards_dir, "train", TRAIN_COLUMNS, cache_mb=cfg.data_cache_mb)
+    columns = train_columns(shards_dir)
+    dataset = FrameDataset(shards_dir, "train", columns, cache_mb=cfg.data_cache_mb)
+    skin: tuple[torch.Tensor, torch.Tensor] | None = None
+    if "verts" not in columns:  # vertices are skinned from the per-frame bones on the training device
+        sub = load_subject_constants(shards_dir)
+        n_bones = dataset.reader.bones.shape[1] if dataset.reader.bones is not None else 0
+        skin = (
+            dense_skin_weights(sub["skin_indices"], sub["skin_weights"], n_bones).to(device),
+            torch.from_numpy(sub["canonical_vertices"]).to(device),
+        )
     n_frames = len(dataset)
     model = build_model(cfg, shards_dir, device)
     needs_pair = model.generator is not None  # the part encoder's global PointNet has BatchNorm over the batch
@@ -577,14 +586,17 @@ def train(
             epoch_sum, epoch_n = 0.0, 0
             for batch in loader:
                 t0 = time.perf_counter()
-                verts = batch["verts_xyz"].to(device, non_blocking=True)
-                transforms = batch["verts_transform"].to(device, non_blocking=True)
+                if skin is not None:
+                    verts, transforms = skin_vertices(batch["bones"].to(device, non_blocking=True), *skin)
+                else:
+                    verts = batch["verts_xyz"].to(device, non_blocking=True)
+                    transforms = batch["verts_transform"].to(device, non_blocking=True)
                 scan_xyz = batch["scan_xyz"].to(device, non_blocking=True)
                 scan_normal = batch["scan_normal"].to(device, non_blocking=True)
                 b = verts.shape[0]
                 flip = step_flips(cfg.seed, step, b, cfg.flip_prob).to(device) if needs_pair else None
                 if needs_pair:
-                    v_np = batch["verts_xyz"].numpy()
+                    v_np = verts.detach().cpu().numpy()
                     if body_sdf is None:
                         body_sdf = BodySDF(v_np, faces)
                     else:

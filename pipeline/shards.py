@@ -3,7 +3,10 @@
 Layout of the artifact (per split ``train``/``test``)::
 
     subject.npz                      per-subject constants (canonical body, body points, cut map, leg condition ids)
-    <split>/frames.parquet           one row per frame: frame, subject, split, sequence, pose, shard, row_group
+    <split>/frames.parquet           one row per frame: frame, subject, split, sequence, pose, shard, row_group and,
+                                     for parametric bodies, bones (J x 3 x 4 LBS bone transforms: with the skinning
+                                     weights of subject.npz they give every vertex transform, so training can skip
+                                     the per-vertex table)
     <split>/body-<k>.parquet         one row per body point per frame: frame, xyz, normal, transform (3x4), gt_label
     <split>/verts-<k>.parquet        one row per body vertex per frame: frame, xyz, transform (3x4)
     <split>/scan-<k>.parquet         one row per GT scan point per frame: frame, xyz, normal, label
@@ -142,7 +145,7 @@ def write_split(
     d = out_dir / split
     d.mkdir(parents=True, exist_ok=True)
     rows = dict.fromkeys(TABLES, 0)
-    index = {"frame": [], "sequence": [], "pose": [], "shard": [], "row_group": []}
+    index: dict[str, list] = {"frame": [], "sequence": [], "pose": [], "shard": [], "row_group": [], "bones": []}
     for start in range(0, len(frames), frames_per_shard):
         k = start // frames_per_shard
         writers = {t: writer(d / f"{t}-{k:03d}.parquet", t, subject) for t in TABLES}
@@ -155,6 +158,8 @@ def write_split(
                 index["frame"].append(rec["id"])
                 index["sequence"].append(rec["sequence"])
                 index["pose"].append(np.asarray(arrays["pose"], np.float32))
+                if "bones" in arrays:
+                    index["bones"].append(np.asarray(arrays["bones"], np.float32)[:, :3, :].reshape(-1))
                 index["shard"].append(k)
                 index["row_group"].append(g)
                 advance()
@@ -164,17 +169,20 @@ def write_split(
     n = len(index["frame"])
     if n == 0:
         raise ValueError(f"split '{split}' has no frames")
-    ftab = pa.table(
-        {
-            "frame": pa.array(index["frame"], pa.int32()),
-            "subject": pa.array([subject] * n, pa.string()),
-            "split": pa.array([split] * n, pa.string()),
-            "sequence": pa.array(index["sequence"], pa.string()),
-            "pose": _fsl(np.stack(index["pose"]), len(index["pose"][0])),
-            "shard": pa.array(index["shard"], pa.int16()),
-            "row_group": pa.array(index["row_group"], pa.int16()),
-        }
-    )
+    cols = {
+        "frame": pa.array(index["frame"], pa.int32()),
+        "subject": pa.array([subject] * n, pa.string()),
+        "split": pa.array([split] * n, pa.string()),
+        "sequence": pa.array(index["sequence"], pa.string()),
+        "pose": _fsl(np.stack(index["pose"]), len(index["pose"][0])),
+        "shard": pa.array(index["shard"], pa.int16()),
+        "row_group": pa.array(index["row_group"], pa.int16()),
+    }
+    if index["bones"]:
+        if len(index["bones"]) != n:
+            raise ValueError("bones: given for some frames only")
+        cols["bones"] = _fsl(np.stack(index["bones"]), len(index["bones"][0]))
+    ftab = pa.table(cols)
     meta = {"freecloth.schema_version": SCHEMA_VERSION, "freecloth.table": "frames", "freecloth.subject": subject}
     pq.write_table(ftab.replace_schema_metadata(meta), d / "frames.parquet", compression="zstd")
     fsync_dir(d)

@@ -338,6 +338,22 @@ def run_shards(ctx: StageContext) -> dict[str, Any]:
             "scan_label": f["scan_label"],
         }
 
+    skin: dict[str, np.ndarray] = {}
+    model = None
+    if ctx.subject.source == "demo":  # parametric body: per-frame bone transforms + skinning replace (V, 3, 4) reads
+        model = body_model_for(ctx.subject, ctx.cache.root)
+        skin = {"skin_indices": model.skin_indices, "skin_weights": model.skin_weights}
+    lbs_error = [0.0]
+
+    def arrays_of_with_bones(rec: dict[str, Any]) -> dict[str, np.ndarray]:
+        out = arrays_of(rec)
+        if model is not None:
+            b = model.forward_kinematics(out["pose"][None])[0].astype(np.float32)  # (J, 4, 4)
+            t = np.einsum("vk,vkij->vij", skin["skin_weights"], b[skin["skin_indices"]])
+            lbs_error[0] = max(lbs_error[0], float(np.abs(t[:, :3] - out["verts_transform"][:, :3]).max()))
+            out["bones"] = b
+        return out
+
     rows: dict[str, Any] = {}
     ctx.reporter.stage_total(ctx.stage.name, len(index["frames"]))
     for split in ("train", "test"):
@@ -349,7 +365,7 @@ def run_shards(ctx: StageContext) -> dict[str, Any]:
             split,
             ctx.subject.id,
             recs,
-            arrays_of,
+            arrays_of_with_bones,
             p.frames_per_shard,
             advance=lambda: ctx.reporter.stage_advance(ctx.stage.name),
         )
@@ -368,13 +384,17 @@ def run_shards(ctx: StageContext) -> dict[str, Any]:
         bp_part=body["bp_part"],
         cutmap=labels,
         leg_ids=leg_condition_ids(body["bp_part"], p.leg_samples, seed=0),
+        **skin,
     )
     counts = {str(k): int((labels == k).sum()) for k in (0, 1, 2)}
     write_json(
         ctx.out_dir / "subject.json",
         {"subject": ctx.subject.id, "cutmap_key": cut_art.key, "counts": counts, "splits": list(rows)},
     )
-    return {"rows": rows, "cutmap_counts": counts}
+    stats: dict[str, Any] = {"rows": rows, "cutmap_counts": counts}
+    if model is not None:  # the bones column must reproduce the stored vertex transforms
+        stats["bones_lbs_max_error"] = lbs_error[0]
+    return stats
 
 
 def _bp(body: dict[str, np.ndarray]) -> Any:

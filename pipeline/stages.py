@@ -177,7 +177,7 @@ STAGES = (
     ),
     Stage(
         "shards",
-        "3",
+        "4",
         ("body", "frames", "cutmap"),
         _shard_params,
         "pipeline.stage_runs:run_shards",

@@ -166,3 +166,23 @@ def test_kill_9_midway_then_rerun_matches_clean_run(demo_pipeline, tmp_path) -> 
         got = json.loads((cache / "artifacts" / stage / clean[stage].key / "manifest.json").read_text())["files"]
         assert {k: v["sha256"] for k, v in art.items()} == {k: v["sha256"] for k, v in got.items()}
     assert list((cache / "tmp").iterdir()) == []
+
+
+def test_bones_reproduce_vertex_transforms_on_the_training_path(demo_pipeline) -> None:
+    """The per-frame bones + skinning weights in the shards give the stored per-vertex transforms and vertices, so
+    training reads only the scan table per step."""
+    import torch
+
+    from model.data import ShardReader, dense_skin_weights, load_subject_constants, skin_vertices, train_columns
+
+    art = demo_pipeline["results"]["shards"].artifact
+    assert art.manifest["stats"]["bones_lbs_max_error"] < 1e-5
+    assert train_columns(art.path) == {"scan": ("xyz", "normal")}
+    sub = load_subject_constants(art.path)
+    r = ShardReader(art.path, "train")
+    f = r.read(3)
+    weights = dense_skin_weights(sub["skin_indices"], sub["skin_weights"], r.bones.shape[1])
+    bones = torch.from_numpy(f["bones"][None].copy())
+    xyz, t = skin_vertices(bones, weights, torch.from_numpy(sub["canonical_vertices"]))
+    np.testing.assert_allclose(t[0].numpy(), f["verts_transform"], atol=1e-5)
+    np.testing.assert_allclose(xyz[0].numpy(), f["verts_xyz"], atol=1e-5)
