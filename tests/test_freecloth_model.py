@@ -167,16 +167,6 @@ def synthetic_shards(tmp_path_factory: pytest.TempPathFactory, body_model) -> Pa
 
 # ------------------------------------------------------------------------------------------------- helpers
 @pytest.fixture(autouse=True)
-def _one_torch_thread() -> object:
-    """One intra-op thread per test (restored after; session fixtures are built outside it): these small ops run
-    fastest that way, and an oversubscribed CPU (parallel test runs) does not stall OpenMP barriers."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(autouse=True)
 def _no_grad() -> object:
     """Forward passes here need no autograd (the one gradient check enables it locally)."""
     with torch.no_grad():

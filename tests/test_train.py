@@ -47,16 +47,6 @@ def small_shards(tmp_path_factory: pytest.TempPathFactory, body_model: Any) -> P
     return session_synthetic_shards(tmp_path_factory, body_model)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> object:
-    """One intra-op thread per test (restored after; session fixtures are built outside it): these small ops run
-    fastest that way, and an oversubscribed CPU (parallel test runs) does not stall OpenMP barriers."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _cfg(**over: Any) -> TrainConfig:
     base = {"device": "cpu", "epochs": 2, "batch_size": 3, "checkpoint_every": 0, "log_every": 1}
     return TrainConfig.from_preset("tiny").with_overrides({**base, **over})
