@@ -338,8 +338,8 @@ def frames_contact_sheet(
 
     frames: build_frame outputs; each is ray-cast as a mesh (scan_vertices, scan_faces, scan_face_label) or, when
     it has no faces, splatted as points (scan_points, scan_normals, scan_label; one pixel per point, z-buffered).
-    height: pixels per view; color: 'normal' (normal map, n * 127.5 + 128) or 'label' (label colour shaded by the
-    normal's view component); at most `max_frames` evenly chosen frames, all at one scale.
+    height: pixels per view; color: 'normal' (camera-space normal map, n * 127.5 + 128) or 'label' (label colour
+    shaded by the normal's view component); at most `max_frames` evenly chosen frames, all at one scale.
     -> (2 height + gap, W, 3) uint8 on white.
     """
     if not frames:
@@ -384,8 +384,10 @@ def frames_contact_sheet(
                 n = np.asarray(f["scan_normals"], dtype=np.float32)[sel]
                 lab = np.asarray(f["scan_label"])[sel] if color == "label" else None
                 m = None
-            if color == "normal":
-                col = np.clip(n * 127.5 + 128.0, 0, 255).astype(np.uint8)
+            if color == "normal":  # camera-space normals, as the render stage shows them (front and back alike)
+                from .render import camera_space_normals
+
+                col = np.clip(camera_space_normals(n, cam) * 127.5 + 128.0, 0, 255).astype(np.uint8)
             else:
                 assert lab is not None
                 col = np.clip(LABEL_COLORS[lab] * (0.3 + 0.7 * np.abs(n[:, 1:2])), 0, 255).astype(np.uint8)

@@ -141,7 +141,7 @@ STAGES = (
     ),
     Stage(
         "frames",
-        "1",
+        "2",
         ("body",),
         _frames_params,
         "pipeline.stage_runs:run_frames",
