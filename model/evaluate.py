@@ -59,9 +59,8 @@ from .freecloth import BRANCH_NAMES, DEFORMED, GENERATED, UNCLOTHED, FreeCloth, 
 from .metrics import (
     InceptionFID,
     chamfer_terms,
-    feature_statistics,
+    fid_from_features,
     fps_reduce,
-    frechet_distance,
     locate_fid_weights,
     normal_consistency,
     normal_map_mse,
@@ -274,31 +273,6 @@ def write_ply(path: Path | str, points: np.ndarray, normals: np.ndarray | None =
 
 
 # ------------------------------------------------------------------------------------------------------------ FID
-
-
-def fid_from_features(feats_a: np.ndarray, feats_b: np.ndarray) -> float:
-    """Fréchet distance of two feature sets, exact for small sets.
-
-    feats_a: (n1, D), feats_b: (n2, D), n1, n2 ≥ 2. FID = ‖μ_a − μ_b‖² + tr Σ_a + tr Σ_b − 2 tr (Σ_a Σ_b)^½ with the
-    unbiased covariances. With Σ_a = AᵀA, Σ_b = BᵀB (A, B the centred features / √(n − 1)), the non-zero eigenvalues of
-    Σ_a Σ_b are the squared singular values of A Bᵀ (n1 × n2), so tr (Σ_a Σ_b)^½ = Σ σ(A Bᵀ): no D × D square root of a
-    rank-deficient matrix (where `scipy.linalg.sqrtm` loses ~1e-3 on a few dozen Inception features). Identical sets
-    give 0 to rounding. When both sets have more than D rows, `metrics.frechet_distance` is used (same value).
-    """
-    a = np.asarray(feats_a, np.float64)
-    b = np.asarray(feats_b, np.float64)
-    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or min(len(a), len(b)) < 2:
-        raise ValueError(f"fid_from_features: need (n >= 2, D) features of equal D, got {a.shape} and {b.shape}")
-    if min(len(a), len(b)) > a.shape[1]:
-        mu1, s1 = feature_statistics(a)
-        mu2, s2 = feature_statistics(b)
-        return frechet_distance(mu1, s1, mu2, s2)
-    mu_a, mu_b = a.mean(0), b.mean(0)
-    ca = (a - mu_a) / math.sqrt(len(a) - 1)
-    cb = (b - mu_b) / math.sqrt(len(b) - 1)
-    sv = np.linalg.svd(ca @ cb.T, compute_uv=False)
-    diff = mu_a - mu_b
-    return float(diff @ diff + np.sum(ca * ca) + np.sum(cb * cb) - 2.0 * np.sum(sv))
 
 
 _INCEPTION: dict[tuple[str, str], InceptionFID] = {}

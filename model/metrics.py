@@ -26,6 +26,7 @@ Conventions (evidence from `paper/freecloth-cvpr2025.tex` and the public code th
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import warnings
 from collections.abc import Iterable
@@ -43,6 +44,7 @@ __all__ = [
     "chamfer_distance",
     "chamfer_terms",
     "feature_statistics",
+    "fid_from_features",
     "fps_reduce",
     "frechet_distance",
     "locate_fid_weights",
@@ -252,6 +254,31 @@ def frechet_distance(
     return float(diff.dot(diff) + np.trace(s1) + np.trace(s2) - 2.0 * np.trace(covmean))
 
 
+def fid_from_features(feats_a: np.ndarray, feats_b: np.ndarray) -> float:
+    """Fréchet distance of two feature sets, exact for small sets.
+
+    feats_a: (n1, D), feats_b: (n2, D), n1, n2 ≥ 2. FID = ‖μ_a − μ_b‖² + tr Σ_a + tr Σ_b − 2 tr (Σ_a Σ_b)^½ with the
+    unbiased covariances. With Σ_a = AᵀA, Σ_b = BᵀB (A, B the centred features / √(n − 1)), the non-zero eigenvalues of
+    Σ_a Σ_b are the squared singular values of A Bᵀ (n1 × n2), so tr (Σ_a Σ_b)^½ = Σ σ(A Bᵀ): no D × D square root of a
+    rank-deficient matrix (where `scipy.linalg.sqrtm` loses ~1e-3 on a few dozen Inception features). Identical sets
+    give 0 to rounding. When both sets have more than D rows, `frechet_distance` is used (same value).
+    """
+    a = np.asarray(feats_a, np.float64)
+    b = np.asarray(feats_b, np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or min(len(a), len(b)) < 2:
+        raise ValueError(f"fid_from_features: need (n >= 2, D) features of equal D, got {a.shape} and {b.shape}")
+    if min(len(a), len(b)) > a.shape[1]:
+        mu1, s1 = feature_statistics(a)
+        mu2, s2 = feature_statistics(b)
+        return frechet_distance(mu1, s1, mu2, s2)
+    mu_a, mu_b = a.mean(0), b.mean(0)
+    ca = (a - mu_a) / math.sqrt(len(a) - 1)
+    cb = (b - mu_b) / math.sqrt(len(b) - 1)
+    sv = np.linalg.svd(ca @ cb.T, compute_uv=False)
+    diff = mu_a - mu_b
+    return float(diff @ diff + np.sum(ca * ca) + np.sum(cb * cb) - 2.0 * np.sum(sv))
+
+
 def feature_statistics(features: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """features: (N, D) -> (mu (D,), sigma (D, D)) float64 with the unbiased covariance (np.cov, rowvar=False)."""
     f = _np(features)
@@ -370,6 +397,10 @@ class InceptionFID:
 
     def fid(self, images_a: ArrayLike | Iterable[ArrayLike], images_b: ArrayLike | Iterable[ArrayLike]) -> float:
         """FID between two sets of uint8 (B, H, W, 3) images (or iterables of batches)."""
-        mu1, s1 = self.statistics(images_a)
-        mu2, s2 = self.statistics(images_b)
-        return frechet_distance(mu1, s1, mu2, s2)
+
+        def feats(images: ArrayLike | Iterable[ArrayLike]) -> np.ndarray:
+            if isinstance(images, np.ndarray | torch.Tensor):
+                return self.features(images)
+            return np.concatenate([self.features(b) for b in images], axis=0)
+
+        return fid_from_features(feats(images_a), feats(images_b))
