@@ -54,7 +54,7 @@ def _main(
 
 
 def _cache() -> Any:
-    from pipeline.engine import Cache
+    from pipeline.engine.cache import Cache
 
     return Cache(STATE.cache_dir)
 
@@ -99,7 +99,7 @@ class RichReporter:
 
 
 def _run_dag(subject_id: str, targets: list[str], force: list[str] | None = None, workers: int = 2) -> dict[str, Any]:
-    from pipeline.stages import PIPELINE
+    from pipeline.dag import PIPELINE
     from pipeline.subject import find_subject
 
     subject = find_subject(subject_id)
@@ -142,7 +142,7 @@ def cutmap(
     out: Annotated[Path | None, typer.Option(help="Where to write the PNG (default: in the cutmap artifact).")] = None,
 ) -> None:
     """Build the clothing-cut map of SUBJECT; print label counts and, for demo subjects, accuracy against the GT."""
-    from pipeline.cutmap_cli import cutmap_command
+    from commands.cutmap import cutmap_command
 
     cutmap_command(subject, viz, segmenter, sam_encoder, sam_decoder, out, _cache(), RichReporter, _console())
 
@@ -192,7 +192,7 @@ def inspect(
     viz: Annotated[bool, typer.Option("--viz", help="Write a preview PNG of the artifact and print its path.")] = False,
 ) -> None:
     """Show what is cached: a table of artifacts, or one artifact's manifest, schema, row counts and images."""
-    from pipeline.inspect import inspect_command
+    from commands.inspect import inspect_command
 
     code = inspect_command(_cache(), target, verify, json_out, viz, _console())
     if code:
@@ -215,7 +215,7 @@ def train(
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
 ) -> None:
     """Train FreeCloth on SUBJECT's shards (preprocessing whatever is missing first)."""
-    from model.train_cli import train_command
+    from commands.train import train_command
 
     train_command(
         subject=subject,
@@ -243,7 +243,7 @@ def eval_(
     frames: Annotated[int | None, typer.Option(help="Evaluate only the first N frames.")] = None,
 ) -> None:
     """Score a trained run on a split: normal-map MSE, FID, CD, NML; renders and PLY exports."""
-    from model.evaluate_cli import eval_command
+    from commands.eval import eval_command
 
     eval_command(run=run, split=split, compare=compare, mesh=mesh, frames=frames, cache=_cache(), console=_console())
 

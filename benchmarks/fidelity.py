@@ -3,9 +3,9 @@
 For each subject (default demo-longdress and demo-skirt): build the shards if missing (the preprocessing DAG, cached),
 train the hybrid model and the deform-only ablation with the same config and the same number of steps (the reduced
 `tiny`-based preset of ``benchmarks/fidelity.yaml``: tiny widths, the paper's N_g), evaluate both on the test split
-(`model.evaluate.evaluate_run`: normal-map MSE and FID of point renders, CD / NML on FPS-reduced predictions, per view
-and per region) and print / write a comparison table. Runs that already hold a finished checkpoint of the same config
-are reused (`--fresh` retrains).
+(`model.eval.protocol.evaluate_run`: normal-map MSE and FID of point renders, CD / NML on FPS-reduced predictions, per
+view and per region) and print / write a comparison table. Runs that already hold a finished checkpoint of the same
+config are reused (`--fresh` retrains).
 
 The paper's claim (Tab. supp. "Effects of the Hybrid Paradigm"): hybrid better on loose garments (ReSynth: FID 37.75 vs
 56.23, MSE 2.61 vs 2.73 × 1e-2). This script reports whatever direction this budget gives.
@@ -29,10 +29,10 @@ from typing import Any
 
 import torch
 
-from model.evaluate import compare_markdown, evaluate_run, summary
-from model.train import CHECKPOINT, TrainConfig, load_checkpoint, load_config_file, train
+from model.eval.protocol import compare_markdown, evaluate_run, summary
+from model.train.loop import CHECKPOINT, TrainConfig, load_checkpoint, load_config_file, train
+from pipeline.engine.io import atomic_write_text, write_json
 from pipeline.errors import FreeclothError
-from pipeline.io import atomic_write_text, write_json
 
 HERE = Path(__file__).resolve().parent
 VARIANTS = (("hybrid", False), ("deform-only", True))
@@ -45,7 +45,7 @@ def cache_root() -> Path:
 
 def shards_of(subject_id: str, cache: Any) -> Path:
     """The subject's shards artifact (built now if missing; cached stages do no work)."""
-    from pipeline.stages import PIPELINE
+    from pipeline.dag import PIPELINE
     from pipeline.subject import find_subject
 
     subject = find_subject(subject_id)
@@ -123,7 +123,7 @@ def main() -> int:
     args = ap.parse_args()
 
     torch.set_num_threads(max(1, args.threads))
-    from pipeline.engine import Cache
+    from pipeline.engine.cache import Cache
 
     cache = Cache(cache_root())
     out = (args.out or cache.root / "runs" / "fidelity").expanduser()

@@ -29,10 +29,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
-from model.data import COLUMNS, TRAIN_COLUMNS, FrameDataset, FrameStream, ShardReader, collate, train_columns
-from pipeline.engine import Cache
-from pipeline.io import load_npz
-from pipeline.stages import PIPELINE
+from model.train.data import COLUMNS, TRAIN_COLUMNS, FrameDataset, FrameStream, ShardReader, collate, train_columns
+from pipeline.dag import PIPELINE
+from pipeline.engine.cache import Cache
+from pipeline.engine.io import load_npz
 from pipeline.subject import find_subject
 
 
@@ -68,7 +68,7 @@ class OfficialPerItem(NpzPerFrame):
         keep = sub["cutmap"] < 2  # the official dataset samples the unclothed + deformed regions on the body
         self.face_id = torch.from_numpy(sub["bp_face"][keep].astype(np.int64))
         self.bary = torch.from_numpy(sub["bp_bary"][keep])
-        from pipeline.parts import LEG_PARTS
+        from pipeline.body.parts import LEG_PARTS
 
         face_part = sub["vertex_parts"][sub["faces"]].max(axis=1)  # a face's part: any of its corners' (legs)
         self.leg_faces = [torch.from_numpy(np.flatnonzero(face_part == int(p))) for p in LEG_PARTS]

@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.anny_body import AnnyBody, default_cache_dir
-from pipeline.body import body_points_of, load_body_arrays
-from pipeline.bodypoints import point_transforms
-from pipeline.engine import Cache
-from pipeline.poses import random_poses
-from pipeline.sdf import signed_distance
-from pipeline.stages import PIPELINE
+from pipeline.body.anny import AnnyBody, default_cache_dir
+from pipeline.body.arrays import body_points_of, load_body_arrays
+from pipeline.body.points import point_transforms
+from pipeline.body.sdf import signed_distance
+from pipeline.dag import PIPELINE
+from pipeline.engine.cache import Cache
+from pipeline.sources.demo.poses import random_poses
 from pipeline.subject import find_subject
 
 

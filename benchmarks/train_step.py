@@ -22,15 +22,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.config import ModelConfig
-from model.freecloth import FreeCloth, SubjectConstants
-from model.train import LossConfig, compute_losses
-from pipeline.anny_body import AnnyBody, default_cache_dir
-from pipeline.bodypoints import interpolate, point_normals, rasterize_uv
-from pipeline.geometry import sample_surface, vertex_normals
-from pipeline.parts import UNCLOTHED_PARTS, Part, point_parts
-from pipeline.sdf import BodySDF
-from pipeline.stage_runs import leg_condition_ids
+from model.net.config import ModelConfig
+from model.net.freecloth import FreeCloth, SubjectConstants
+from model.train.loop import LossConfig, compute_losses
+from pipeline.body.anny import AnnyBody, default_cache_dir
+from pipeline.body.geometry import sample_surface, vertex_normals
+from pipeline.body.parts import UNCLOTHED_PARTS, Part, point_parts
+from pipeline.body.points import interpolate, point_normals, rasterize_uv
+from pipeline.body.sdf import BodySDF
+from pipeline.stages.shards import leg_condition_ids
 
 SCAN_POINTS = 40_000
 LEG_SAMPLES = 2048

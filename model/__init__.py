@@ -1,6 +1,3 @@
-"""FreeCloth model: pure-torch point ops, encoders, decoder, generator, losses and their configs.
-
-Layout: `ops` (FPS, ball query, grouping, three-NN interpolation, kNN, Chamfer matching), `encoders` (PointNet++ local
-pose encoder, part-aware pose encoder), `decoder` (POP pose decoder), `generator` (SpareNet-style folding generator),
-`losses` (Chamfer, normal, regularisers, collision, loss weights), `config` (dataclass configs: `paper` and `tiny`).
-"""
+"""The FreeCloth model, pure torch: ``net`` (ops, encoders, decoder, generator, the hybrid model and its config),
+``train`` (config, shard datasets, losses, the loop, checkpoints), ``eval`` (splat renderer, metrics, the protocol,
+exports). Reaches preprocessing only through ``pipeline.readers`` and the body layer's public helpers."""

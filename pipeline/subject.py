@@ -13,7 +13,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import FreeclothError, ManifestError
+from pipeline.errors import FreeclothError, ManifestError
 
 
 class Strict(BaseModel):
@@ -68,8 +68,8 @@ class SegmentParams(Strict):
     backend: Literal["auto", "geometric", "sam"] = "auto"
     sam_encoder: Path | None = None
     sam_decoder: Path | None = None
-    geometric: dict[str, Any] = Field(default_factory=dict)  # pipeline.segment.GeometricParams overrides
-    sam: dict[str, Any] = Field(default_factory=dict)  # pipeline.segment.SamParams overrides
+    geometric: dict[str, Any] = Field(default_factory=dict)  # pipeline.stages.segment.GeometricParams overrides
+    sam: dict[str, Any] = Field(default_factory=dict)  # pipeline.stages.segment.SamParams overrides
 
 
 class ShardParams(Strict):
@@ -80,7 +80,7 @@ class ShardParams(Strict):
 class StageParams(Strict):
     render: RenderParams = RenderParams()
     segment: SegmentParams = SegmentParams()
-    cutmap: dict[str, Any] = Field(default_factory=dict)  # pipeline.cutmap.CutmapParams overrides
+    cutmap: dict[str, Any] = Field(default_factory=dict)  # pipeline.stages.cutmap.CutmapParams overrides
     shards: ShardParams = ShardParams()
 
 
@@ -118,8 +118,8 @@ class Subject(Strict):
     def stage_models(self) -> dict[str, BaseModel]:
         """The stage-module parameter models built from the manifest's dict sections (validated there, lazily
         imported so that loading a manifest stays cheap)."""
-        from .cutmap import CutmapParams
-        from .segment import GeometricParams, SamParams
+        from pipeline.stages.cutmap import CutmapParams
+        from pipeline.stages.segment import GeometricParams, SamParams
 
         out: dict[str, BaseModel] = {}
         for name, cls, data in (
@@ -137,8 +137,9 @@ class Subject(Strict):
         return out
 
     def garment_spec(self) -> Any:
-        """The validated ``pipeline.garments.GarmentSpec`` (preset of ``garment.type`` overridden by the rest)."""
-        from .garments import GarmentSpec
+        """The validated ``pipeline.sources.demo.garments.GarmentSpec`` (preset of ``garment.type`` overridden by the
+        rest)."""
+        from pipeline.sources.demo.garments import GarmentSpec
 
         g = dict(self.garment)
         kind = g.pop("type", None)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.anny_body import AnnyBody, default_cache_dir
-from pipeline.bodypoints import BodyPoints, rasterize_uv
+from pipeline.body.anny import AnnyBody, default_cache_dir
+from pipeline.body.points import BodyPoints, rasterize_uv
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -53,8 +53,8 @@ stages:
 
 def make_cache(root):
     """A fresh freecloth cache that shares the machine's built anny model data (never rebuilt per test)."""
-    from pipeline.anny_body import default_cache_dir
-    from pipeline.engine import Cache
+    from pipeline.body.anny import default_cache_dir
+    from pipeline.engine.cache import Cache
 
     models = default_cache_dir() / "models"
     models.mkdir(parents=True, exist_ok=True)
@@ -75,7 +75,7 @@ def demo_pipeline(tmp_path_factory, body_model):
 
     Returns {"subject", "cache", "results": {stage: StageResult}, "manifest": path}.
     """
-    from pipeline.stages import PIPELINE
+    from pipeline.dag import PIPELINE
     from pipeline.subject import load_subject
 
     root = tmp_path_factory.mktemp("demo")

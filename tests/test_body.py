@@ -11,12 +11,12 @@ import pytest
 import torch
 import trimesh
 
-from pipeline.anny_body import AnnyBody, Phenotype, default_cache_dir, model_data_path
-from pipeline.body import BODY_KEYS, build_body_arrays, load_body_arrays
-from pipeline.bodymodel import BodyModel, PosedBody, load_body_model
+from pipeline.body.anny import AnnyBody, Phenotype, default_cache_dir, model_data_path
+from pipeline.body.arrays import BODY_KEYS, build_body_arrays, load_body_arrays
+from pipeline.body.model import BodyModel, PosedBody, load_body_model
+from pipeline.body.parts import LEG_PARTS, NO_SEGMENT, UNCLOTHED_PARTS, Part, parts_png
+from pipeline.engine.io import load_png, npz_bytes, save_npz
 from pipeline.errors import ArtifactError, FreeclothError
-from pipeline.io import load_png, npz_bytes, save_npz
-from pipeline.parts import LEG_PARTS, NO_SEGMENT, UNCLOTHED_PARTS, Part, parts_png
 
 
 def _random_poses(body: AnnyBody, n: int, seed: int, scale: float = 0.3) -> np.ndarray:

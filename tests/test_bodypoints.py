@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.anny_body import AnnyBody
-from pipeline.bodypoints import (
+from pipeline.body.anny import AnnyBody
+from pipeline.body.geometry import apply_transforms, face_normals
+from pipeline.body.points import (
     BodyPoints,
     interpolate,
     pixel_centers_uv,
@@ -15,7 +16,6 @@ from pipeline.bodypoints import (
     sample_uv_image,
     uv_image,
 )
-from pipeline.geometry import apply_transforms, face_normals
 
 
 def _square_uvs() -> np.ndarray:

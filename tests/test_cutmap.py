@@ -1,5 +1,5 @@
-"""pipeline.cutmap: the clothing-cut map (unclothed / deformed / generated per body point) on a synthetic skirt scene
-with exact ground truth, and on the anny demo frames (skirt, dress, long dress)."""
+"""pipeline.stages.cutmap: the clothing-cut map (unclothed / deformed / generated per body point) on a synthetic skirt
+scene with exact ground truth, and on the anny demo frames (skirt, dress, long dress)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.cutmap import (
+from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part
+from pipeline.engine.io import load_png, save_npz, save_png
+from pipeline.errors import FreeclothError
+from pipeline.sources.synthetic import synthetic_scene
+from pipeline.stages.cutmap import (
     DEFORMED,
     GENERATED,
     LABEL_COLORS,
@@ -19,17 +23,13 @@ from pipeline.cutmap import (
     compute_cutmap,
     cutmap_accuracy,
     cutmap_arrays,
-    cutmap_viz,
     posed_body_points,
-    synthetic_scene,
     uv_label_image,
     visual_hull_test,
 )
-from pipeline.errors import FreeclothError
-from pipeline.io import load_png, save_npz, save_png
-from pipeline.parts import LEG_PARTS, UNCLOTHED_PARTS, Part
-from pipeline.render import render_views
-from pipeline.segment import GeometricSegmenter, gt_loose_masks
+from pipeline.stages.cutmap_viz import cutmap_viz
+from pipeline.stages.render import render_views
+from pipeline.stages.segment import GeometricSegmenter, gt_loose_masks
 
 RES = 512
 
@@ -202,7 +202,7 @@ def test_face_labels_follow_the_points(scene: dict) -> None:
 
 @pytest.fixture(scope="module")
 def demo_body(body_model) -> dict:  # type: ignore[no-untyped-def]
-    from pipeline.body import build_body_arrays
+    from pipeline.body.arrays import build_body_arrays
 
     return build_body_arrays(body_model, 256)
 
@@ -210,8 +210,8 @@ def demo_body(body_model) -> dict:  # type: ignore[no-untyped-def]
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["skirt", "dress", "longdress"])
 def test_demo_frames(kind: str, body_model, demo_body: dict) -> None:  # type: ignore[no-untyped-def]
-    from pipeline.garments import GarmentSpec
-    from pipeline.scan import build_frame
+    from pipeline.sources.demo.garments import GarmentSpec
+    from pipeline.sources.demo.scan import build_frame
 
     frame = build_frame(body_model, demo_body, body_model.rest_pose(), GarmentSpec.preset(kind), 20000, 0)
     t0 = time.perf_counter()

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel
 
-from pipeline.engine import Cache, Pipeline, Stage, StageContext, verify
+from pipeline.engine.cache import Cache, Pipeline, Stage, StageContext, verify
 
 
 @dataclass

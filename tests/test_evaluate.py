@@ -1,6 +1,6 @@
-"""Evaluation (`model.evaluate`, `freecloth eval`): metrics.json keys and values on a real (tiny, briefly trained) run
-of the small demo subject, PLY round trips, the side-by-side picture, `--compare`, one-line errors, FID with the real
-Inception weights."""
+"""Evaluation (`model.eval.protocol`, `freecloth eval`): metrics.json keys and values on a real (tiny, briefly trained)
+run of the small demo subject, PLY round trips, the side-by-side picture, `--compare`, one-line errors, FID with the
+real Inception weights."""
 
 from __future__ import annotations
 
@@ -15,8 +15,18 @@ import numpy as np
 import pytest
 import torch
 
-from model.data import FrameDataset
-from model.evaluate import (
+from commands.eval import eval_command
+from model.eval.metrics import (
+    FID_WEIGHTS_ENV,
+    InceptionFID,
+    chamfer_distance,
+    feature_statistics,
+    frechet_distance,
+    locate_fid_weights,
+    normal_consistency,
+    normal_map_mse,
+)
+from model.eval.protocol import (
     BRANCH_COLORS,
     METRICS_JSON,
     METRICS_MD,
@@ -29,22 +39,12 @@ from model.evaluate import (
     up_axis_of,
     write_ply,
 )
-from model.evaluate_cli import eval_command
-from model.freecloth import SubjectConstants
-from model.metrics import (
-    FID_WEIGHTS_ENV,
-    InceptionFID,
-    chamfer_distance,
-    feature_statistics,
-    frechet_distance,
-    locate_fid_weights,
-    normal_consistency,
-    normal_map_mse,
-)
-from model.render import OrthographicCamera, render_points
-from model.train import CHECKPOINT, TrainConfig, load_checkpoint, save_checkpoint, train
+from model.eval.render import OrthographicCamera, render_points
+from model.net.freecloth import SubjectConstants
+from model.train.data import FrameDataset
+from model.train.loop import CHECKPOINT, TrainConfig, load_checkpoint, save_checkpoint, train
+from pipeline.engine.io import load_png
 from pipeline.errors import FreeclothError
-from pipeline.io import load_png
 
 RES = 128
 VIEWS2 = ("front", "back")

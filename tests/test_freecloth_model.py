@@ -17,25 +17,16 @@ import numpy as np
 import pytest
 import torch
 
-from model import ops
-from model.config import ModelConfig, parameter_counts
-from model.data import TRAIN_COLUMNS, FrameDataset, collate
-from model.freecloth import (
-    DEFORMED,
-    FLIP_SWAP,
-    GENERATED,
-    UNCLOTHED,
-    FreeCloth,
-    SubjectConstants,
-    flip_condition,
-)
-from pipeline.bodypoints import interpolate, point_normals, point_transforms, rasterize_uv
+from model.net import ops
+from model.net.config import ModelConfig, parameter_counts
+from model.net.freecloth import DEFORMED, FLIP_SWAP, GENERATED, UNCLOTHED, FreeCloth, SubjectConstants, flip_condition
+from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
+from pipeline.body.geometry import sample_surface, vertex_normals
+from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part, point_parts
+from pipeline.body.points import interpolate, point_normals, point_transforms, rasterize_uv
+from pipeline.engine.io import save_npz, write_json
 from pipeline.errors import ArtifactError
-from pipeline.geometry import sample_surface, vertex_normals
-from pipeline.io import save_npz, write_json
-from pipeline.parts import LEG_PARTS, UNCLOTHED_PARTS, Part, point_parts
-from pipeline.shards import write_split
-from pipeline.stage_runs import leg_condition_ids
+from pipeline.stages.shards import leg_condition_ids, write_split
 
 SYNTH_SUBJECT = "synthetic-skirt"
 
@@ -257,7 +248,7 @@ def test_deformed_points_with_zero_residual_are_lbs_of_the_canonical_points(synt
     idx = torch.nonzero(consts.cutmap == DEFORMED).flatten().numpy()
     p_c = consts.bp_canonical.numpy()[idx].astype(np.float64)
     for b, item in enumerate(items):
-        # the shards' per-point transforms come from pipeline.bodypoints.point_transforms (numpy, float64 blend)
+        # the shards' per-point transforms come from pipeline.body.points.point_transforms (numpy, float64 blend)
         t = item["body_transform"][idx].astype(np.float64)
         ref = np.einsum("nij,nj->ni", t[:, :3, :3], p_c) + t[:, :3, 3]
         np.testing.assert_allclose(deformed[b], ref, atol=2e-6, rtol=0)

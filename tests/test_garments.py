@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from pipeline.anny_body import AnnyBody
-from pipeline.body import build_body_arrays
-from pipeline.garments import (
+from pipeline.body.anny import AnnyBody
+from pipeline.body.arrays import build_body_arrays
+from pipeline.body.geometry import face_normals, sample_surface
+from pipeline.body.parts import Part
+from pipeline.body.sdf import signed_distance
+from pipeline.sources.demo.garments import (
     GarmentRig,
     GarmentSpec,
     LooseGarment,
@@ -17,10 +20,7 @@ from pipeline.garments import (
     garment_rig,
     top_region,
 )
-from pipeline.geometry import face_normals, sample_surface
-from pipeline.parts import Part
-from pipeline.poses import random_poses, walk_cycle
-from pipeline.sdf import signed_distance
+from pipeline.sources.demo.poses import random_poses, walk_cycle
 
 TYPES = ("skirt", "dress", "longdress")
 
@@ -248,7 +248,7 @@ def test_top_regions_nest(rig: GarmentRig) -> None:
 def test_push_out_restores_the_clearance(
     rig: GarmentRig, posed_frames: list[np.ndarray], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import pipeline.garments as garments
+    import pipeline.sources.demo.garments as garments
 
     real = garments._slice_support
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.geometry import (
+from pipeline.body.geometry import (
     apply_rotations,
     apply_transforms,
     barycentric_interpolate,

@@ -1,4 +1,4 @@
-"""model.losses on inputs with known values."""
+"""model.train.losses on inputs with known values."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from model import ops
-from model.losses import (
+from model.net import ops
+from model.train.losses import (
     LossWeights,
     chamfer_loss,
     code_loss,

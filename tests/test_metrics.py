@@ -1,4 +1,5 @@
-"""model.metrics: Chamfer/NML against analytic and brute-force values, normal-map MSE, Fréchet distance, FID net."""
+"""model.eval.metrics: Chamfer/NML against analytic and brute-force values, normal-map MSE, Fréchet distance, FID
+net."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 import torch
 from scipy import linalg
 
-from model.metrics import (
+from model.eval.metrics import (
     FID_WEIGHTS_ENV,
     InceptionFID,
     chamfer_distance,
@@ -156,7 +157,7 @@ def test_normal_map_mse_known_values_and_masks() -> None:
 
 
 def test_normal_map_mse_on_uint8_colour_images() -> None:
-    from model.render import normal_to_rgb
+    from model.eval.render import normal_to_rgb
 
     rng = np.random.default_rng(1)
     a = torch.from_numpy(rng.normal(size=(16, 16, 3))).float()

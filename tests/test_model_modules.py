@@ -8,12 +8,12 @@ import pytest
 import torch
 from torch import nn
 
-from model import ops
-from model.config import ModelConfig, count_parameters, model_config, parameter_counts
-from model.decoder import PoseDecoder
-from model.encoders import PartPoseEncoder, PointNet2LocalEncoder, compute_topology
-from model.generator import FoldingGenerator, make_grid
-from model.losses import chamfer_loss
+from model.net import ops
+from model.net.config import ModelConfig, count_parameters, model_config, parameter_counts
+from model.net.decoder import PoseDecoder
+from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder, compute_topology
+from model.net.generator import FoldingGenerator, make_grid
+from model.train.losses import chamfer_loss
 from pipeline.errors import FreeclothError
 
 

@@ -1,4 +1,4 @@
-"""model.ops against brute-force numpy / scipy references."""
+"""model.net.ops against brute-force numpy / scipy references."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from model import ops
+from model.net import ops
 
 
 def _rand(b: int, n: int, c: int = 3, seed: int = 0) -> torch.Tensor:

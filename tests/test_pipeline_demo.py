@@ -14,9 +14,9 @@ import numpy as np
 import pyarrow.parquet as pq
 from conftest import make_cache, write_small_manifest
 
-from pipeline.engine import verify
-from pipeline.io import load_npz
-from pipeline.stages import PIPELINE
+from pipeline.dag import PIPELINE
+from pipeline.engine.cache import verify
+from pipeline.engine.io import load_npz
 from pipeline.subject import load_subject
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,7 +173,7 @@ def test_bones_reproduce_vertex_transforms_on_the_training_path(demo_pipeline) -
     training reads only the scan table per step."""
     import torch
 
-    from model.data import ShardReader, dense_skin_weights, load_subject_constants, skin_vertices, train_columns
+    from model.train.data import ShardReader, dense_skin_weights, load_subject_constants, skin_vertices, train_columns
 
     art = demo_pipeline["results"]["shards"].artifact
     assert art.manifest["stats"]["bones_lbs_max_error"] < 1e-5

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.anny_body import AnnyBody
+from pipeline.body.anny import AnnyBody
 from pipeline.errors import FreeclothError
-from pipeline.garments import GarmentSpec
-from pipeline.poses import (
+from pipeline.sources.demo.garments import GarmentSpec
+from pipeline.sources.demo.poses import (
     JOINT_LIMITS,
     PoseSequenceSpec,
     ankle_positions,

@@ -1,4 +1,4 @@
-"""model.render: cameras/views, z-buffered splatting, and agreement with ray-cast mesh normal maps."""
+"""model.eval.render: cameras/views, z-buffered splatting, and agreement with ray-cast mesh normal maps."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 import trimesh
 
-from model.render import (
+from model.eval.render import (
     VIEWS,
     OrthographicCamera,
     PinholeCamera,
@@ -21,7 +21,7 @@ from model.render import (
     render_points,
     view_rotation,
 )
-from pipeline.geometry import sample_surface
+from pipeline.body.geometry import sample_surface
 
 # Agreement bounds between the splatted point cloud and the ray-cast mesh of the same surface, in [-1, 1] normal units
 # (per-pixel ‖n_points - n_mesh‖², mean over pixels covered in both) and coverage IoU. Measured at 256²:

@@ -13,15 +13,40 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline import resynth as rs
-from pipeline.body import BODY_ARRAYS, BODY_KEYS
-from pipeline.bodypoints import BodyPoints, pixel_centers_uv, rasterize_uv
+from pipeline.body.arrays import BODY_ARRAYS, BODY_KEYS
+from pipeline.body.parts import Part
+from pipeline.body.points import BodyPoints, pixel_centers_uv, rasterize_uv
+from pipeline.body.reconstruct import scan_mesh_from_points
+from pipeline.body.smplx import SMPLX_JOINT_PARTS, SMPLX_TO_FREECLOTH, load_obj_vertices, load_smplx_model
 from pipeline.errors import FreeclothError
-from pipeline.parts import Part
+from pipeline.sources.resynth.assets import (
+    UV_BARY_FILE,
+    UV_FACES_FILE,
+    UV_MASK_FILE,
+    body_arrays_from_smplx,
+    corner_uvs_from_raster,
+    load_uv_assets,
+    orient_corner_uvs,
+    resynth_body_arrays,
+)
+from pipeline.sources.resynth.cutmap import load_cut_map
+from pipeline.sources.resynth.frames import (
+    FRAME_KEYS,
+    ResynthFrame,
+    frame_canonical_distance,
+    list_resynth_frames,
+    load_resynth_frame,
+    minimal_body_shape_path,
+    nearest_canonical,
+    part_rotations,
+    resynth_frame_arrays,
+    resynth_index,
+    rotation_distance,
+)
 
 SUBJECT = "rp_test_posed_001"
 RES = 128
-A = rs.SMPLX_TO_FREECLOTH
+A = SMPLX_TO_FREECLOTH
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -95,9 +120,9 @@ def _write_uv_assets(folder: Path, f: np.ndarray, uvs: np.ndarray) -> BodyPoints
     mask[bp.pixel[:, 0], bp.pixel[:, 1]] = bp.face
     bary = np.zeros((RES * RES, 3), dtype=np.float32)
     bary[bp.pixel[:, 0] * RES + bp.pixel[:, 1]] = bp.bary
-    np.save(folder / rs.UV_MASK_FILE, mask)
-    np.save(folder / rs.UV_BARY_FILE, bary)
-    np.save(folder / rs.UV_FACES_FILE, f.astype(np.int64))
+    np.save(folder / UV_MASK_FILE, mask)
+    np.save(folder / UV_BARY_FILE, bary)
+    np.save(folder / UV_FACES_FILE, f.astype(np.int64))
     return bp
 
 
@@ -183,9 +208,9 @@ def _one_line(e: pytest.ExceptionInfo[FreeclothError]) -> str:
 
 
 def test_uv_assets_round_trip(world: dict[str, Any]) -> None:
-    uv = rs.load_uv_assets(world["assets"], resolution=RES)
+    uv = load_uv_assets(world["assets"], resolution=RES)
     bp, ref = uv.points, world["bp"]
-    mask = np.load(world["assets"] / rs.UV_MASK_FILE)
+    mask = np.load(world["assets"] / UV_MASK_FILE)
     assert len(bp) == int((mask >= 0).sum()) == len(ref)
     assert bp.face.dtype == np.int32 and bp.bary.dtype == np.float32 and bp.pixel.dtype == np.int32
     assert uv.faces.dtype == np.int32 and uv.faces.shape == world["f"].shape and uv.resolution == RES
@@ -210,36 +235,36 @@ def test_uv_assets_errors(world: dict[str, Any], tmp_path: Path) -> None:
     def copy_with(**arrays: np.ndarray) -> Path:
         d = tmp_path / f"assets{len(list(tmp_path.iterdir()))}"
         d.mkdir()
-        for name in (rs.UV_MASK_FILE, rs.UV_BARY_FILE, rs.UV_FACES_FILE):
+        for name in (UV_MASK_FILE, UV_BARY_FILE, UV_FACES_FILE):
             np.save(d / name, arrays.get(name, np.load(src / name)))
         return d
 
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(copy_with(**{rs.UV_BARY_FILE: np.zeros((RES * RES - 1, 3), np.float32)}))
+        load_uv_assets(copy_with(**{UV_BARY_FILE: np.zeros((RES * RES - 1, 3), np.float32)}))
     msg = _one_line(e)
-    assert rs.UV_BARY_FILE in msg and f"({RES * RES}, 3)" in msg
+    assert UV_BARY_FILE in msg and f"({RES * RES}, 3)" in msg
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(copy_with(**{rs.UV_MASK_FILE: np.zeros((RES, RES), np.float32)}))
-    assert rs.UV_MASK_FILE in _one_line(e) and "(256, 256)" in str(e.value)
+        load_uv_assets(copy_with(**{UV_MASK_FILE: np.zeros((RES, RES), np.float32)}))
+    assert UV_MASK_FILE in _one_line(e) and "(256, 256)" in str(e.value)
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(copy_with(**{rs.UV_FACES_FILE: np.zeros((10, 4), np.int64)}))
-    assert rs.UV_FACES_FILE in _one_line(e) and "(F, 3)" in str(e.value)
-    bad_mask = np.load(src / rs.UV_MASK_FILE)
+        load_uv_assets(copy_with(**{UV_FACES_FILE: np.zeros((10, 4), np.int64)}))
+    assert UV_FACES_FILE in _one_line(e) and "(F, 3)" in str(e.value)
+    bad_mask = np.load(src / UV_MASK_FILE)
     bad_mask[0, 0] = len(world["f"]) + 5
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(copy_with(**{rs.UV_MASK_FILE: bad_mask}))
-    assert rs.UV_MASK_FILE in _one_line(e) and "outside" in str(e.value)
+        load_uv_assets(copy_with(**{UV_MASK_FILE: bad_mask}))
+    assert UV_MASK_FILE in _one_line(e) and "outside" in str(e.value)
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(src, resolution=256)
+        load_uv_assets(src, resolution=256)
     assert "(256, 256)" in _one_line(e) and "uv_resolution" in str(e.value)
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(tmp_path / "nowhere")
+        load_uv_assets(tmp_path / "nowhere")
     assert "nowhere" in _one_line(e)
     d = copy_with()
-    (d / rs.UV_FACES_FILE).unlink()
+    (d / UV_FACES_FILE).unlink()
     with pytest.raises(FreeclothError) as e:
-        rs.load_uv_assets(d)
-    assert rs.UV_FACES_FILE in _one_line(e) and "not found" in str(e.value)
+        load_uv_assets(d)
+    assert UV_FACES_FILE in _one_line(e) and "not found" in str(e.value)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -247,7 +272,7 @@ def test_uv_assets_errors(world: dict[str, Any], tmp_path: Path) -> None:
 
 
 def test_smplx_model_and_parts(world: dict[str, Any]) -> None:
-    m = rs.load_smplx_model(world["model_dir"])  # folder -> smplx/SMPLX_NEUTRAL.npz
+    m = load_smplx_model(world["model_dir"])  # folder -> smplx/SMPLX_NEUTRAL.npz
     assert m.path.name == "SMPLX_NEUTRAL.npz"
     assert m.v_template.dtype == np.float32 and m.v_template.shape == world["v"].shape
     assert m.faces.dtype == np.int32 and m.weights.dtype == np.float32 and m.weights.shape == (len(world["v"]), 55)
@@ -277,11 +302,11 @@ def test_smplx_model_and_parts(world: dict[str, Any]) -> None:
         assert np.all(parts[j == joint] == part), joint
     # the REFERENCE's hand/foot joints, and the full table's coverage
     for joint in (7, 8, 10, 11, 20, 21):
-        assert Part(int(rs.SMPLX_JOINT_PARTS[joint])).name.startswith(("HAND", "FOOT"))
+        assert Part(int(SMPLX_JOINT_PARTS[joint])).name.startswith(("HAND", "FOOT"))
     for joint in (12, 15, 22, 23, 24):
-        assert rs.SMPLX_JOINT_PARTS[joint] == Part.HEAD
-    assert set(np.unique(rs.SMPLX_JOINT_PARTS[25:40])) == {int(Part.HAND_L)}
-    assert set(np.unique(rs.SMPLX_JOINT_PARTS[40:55])) == {int(Part.HAND_R)}
+        assert SMPLX_JOINT_PARTS[joint] == Part.HEAD
+    assert set(np.unique(SMPLX_JOINT_PARTS[25:40])) == {int(Part.HAND_L)}
+    assert set(np.unique(SMPLX_JOINT_PARTS[40:55])) == {int(Part.HAND_R)}
 
 
 def test_smplx_model_errors(world: dict[str, Any], tmp_path: Path) -> None:
@@ -291,26 +316,26 @@ def test_smplx_model_errors(world: dict[str, Any], tmp_path: Path) -> None:
     del z["weights"]
     np.savez(path, **z)
     with pytest.raises(FreeclothError) as e:
-        rs.load_smplx_model(path)
+        load_smplx_model(path)
     msg = _one_line(e)
     assert str(path) in msg and "'weights'" in msg
     z["weights"] = np.ones((len(v), 52)) / 52
     np.savez(path, **z)
     with pytest.raises(FreeclothError) as e:
-        rs.load_smplx_model(path)
+        load_smplx_model(path)
     msg = _one_line(e)
     assert str(path) in msg and "weights" in msg and f"({len(v)}, 55)" in msg
     with pytest.raises(FreeclothError) as e:
-        rs.load_smplx_model(tmp_path / "empty_folder_missing")
+        load_smplx_model(tmp_path / "empty_folder_missing")
     assert "empty_folder_missing" in _one_line(e)
     (tmp_path / "b").mkdir()
     with pytest.raises(FreeclothError) as e:
-        rs.load_smplx_model(tmp_path / "b")
+        load_smplx_model(tmp_path / "b")
     assert "SMPLX_NEUTRAL.npz" in _one_line(e)
 
 
 def test_body_arrays(world: dict[str, Any]) -> None:
-    arrays = rs.resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
+    arrays = resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
     assert tuple(arrays) == BODY_KEYS
     for k, (dtype, ndim) in BODY_ARRAYS.items():
         assert arrays[k].dtype == dtype and arrays[k].ndim == ndim, k
@@ -330,15 +355,15 @@ def test_body_arrays(world: dict[str, Any]) -> None:
     # the model file's vt/ft are used as they are (they match the raster's orientation)
     np.testing.assert_allclose(arrays["corner_uvs"], world["uvs"], atol=1e-6)
     # without minimal_body_shape: v_template; axes kept when asked
-    uv = rs.load_uv_assets(world["assets"])
-    m = rs.load_smplx_model(world["model_dir"])
-    raw = rs.body_arrays_from_smplx(m, uv, to_freecloth_axes=False)
+    uv = load_uv_assets(world["assets"])
+    m = load_smplx_model(world["model_dir"])
+    raw = body_arrays_from_smplx(m, uv, to_freecloth_axes=False)
     np.testing.assert_allclose(raw["canonical_vertices"], world["v"], atol=1e-6)
 
 
 def test_corner_uvs_from_raster(world: dict[str, Any]) -> None:
     bp, uvs = world["bp"], world["uvs"]
-    out = rs.corner_uvs_from_raster(world["f"], bp)
+    out = corner_uvs_from_raster(world["f"], bp)
     assert out.shape == uvs.shape and out.dtype == np.float32
     assert out.min() >= 0 and out.max() <= 1
     counts = np.bincount(bp.face, minlength=len(world["f"]))
@@ -354,18 +379,18 @@ def test_corner_uvs_from_raster(world: dict[str, Any]) -> None:
     # a flipped model-file layout is turned back to the raster's orientation
     flipped = uvs.copy()
     flipped[..., 1] = 1.0 - flipped[..., 1]
-    np.testing.assert_allclose(rs.orient_corner_uvs(flipped, bp), uvs, atol=1e-6)
-    np.testing.assert_allclose(rs.orient_corner_uvs(uvs, bp), uvs, atol=1e-6)
+    np.testing.assert_allclose(orient_corner_uvs(flipped, bp), uvs, atol=1e-6)
+    np.testing.assert_allclose(orient_corner_uvs(uvs, bp), uvs, atol=1e-6)
 
 
 def test_obj_vertices_errors(world: dict[str, Any], tmp_path: Path) -> None:
-    obj = rs.minimal_body_shape_path(world["root"], SUBJECT)
+    obj = minimal_body_shape_path(world["root"], SUBJECT)
     with pytest.raises(FreeclothError) as e:
-        rs.load_obj_vertices(obj, n_vertices=10475)
+        load_obj_vertices(obj, n_vertices=10475)
     msg = _one_line(e)
     assert str(obj) in msg and "10475" in msg
     with pytest.raises(FreeclothError) as e:
-        rs.load_obj_vertices(tmp_path / "missing.obj")
+        load_obj_vertices(tmp_path / "missing.obj")
     assert "missing.obj" in _one_line(e)
 
 
@@ -374,12 +399,12 @@ def test_obj_vertices_errors(world: dict[str, Any], tmp_path: Path) -> None:
 
 
 def test_list_and_load_frames(world: dict[str, Any]) -> None:
-    refs = rs.list_resynth_frames(world["root"], SUBJECT)
+    refs = list_resynth_frames(world["root"], SUBJECT)
     assert [r.split for r in refs] == ["train", "train", "test"]
     assert [r.sequence for r in refs] == ["96_jerseyShort_squat", "96_jerseyShort_squat", "96_walk"]
     assert refs[0].name.endswith("000001") and refs[1].name.endswith("000002")
     n_v = len(world["v"])
-    frames = [rs.load_resynth_frame(r.path, n_vertices=n_v) for r in refs]
+    frames = [load_resynth_frame(r.path, n_vertices=n_v) for r in refs]
     for fr, ref in zip(frames, refs, strict=True):
         assert fr.body_verts.dtype == np.float32 and fr.body_verts.shape == (n_v, 3)
         assert fr.rotations.dtype == np.float32 and fr.rotations.shape == (n_v, 3, 3)  # from (V,3,3) and (V,4,4)
@@ -387,27 +412,27 @@ def test_list_and_load_frames(world: dict[str, Any]) -> None:
         np.testing.assert_allclose(np.linalg.norm(fr.scan_normals, axis=1), 1.0, atol=1e-6)
         assert fr.scan_name == ref.name
     # the near-canonical frame is the identity-rotation one (the second file), whatever the order
-    dists = [rs.frame_canonical_distance(r.path, n_v) for r in refs]
-    assert dists == [rs.rotation_distance(fr.rotations) for fr in frames]
-    assert rs.nearest_canonical(dists) == 1
+    dists = [frame_canonical_distance(r.path, n_v) for r in refs]
+    assert dists == [rotation_distance(fr.rotations) for fr in frames]
+    assert nearest_canonical(dists) == 1
     assert dists[1] == pytest.approx(0.0, abs=1e-3) and min(dists[0], dists[2]) > 0.1
-    index = rs.resynth_index(world["root"], SUBJECT, n_v)
+    index = resynth_index(world["root"], SUBJECT, n_v)
     assert index["canonical_frame"] == 1
     assert [r["id"] for r in index["frames"]] == [0, 1, 2]
     assert [r["canonical_distance"] for r in index["frames"]] == dists
     assert [world["root"] / r["file"] for r in index["frames"]] == [r.path for r in refs]
     with pytest.raises(FreeclothError) as e:
-        rs.resynth_index(world["root"], SUBJECT, n_v + 1)
+        resynth_index(world["root"], SUBJECT, n_v + 1)
     assert "vtransf" in _one_line(e) and f"({n_v + 1}, 3, 3)" in str(e.value)
 
 
 def test_frame_arrays_exact_transforms(world: dict[str, Any]) -> None:
-    body = rs.resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
+    body = resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
     cano, parts, n = body["canonical_vertices"], body["vertex_parts"], len(body["bp_face"])
-    for ref in rs.list_resynth_frames(world["root"], SUBJECT):
-        fr = rs.load_resynth_frame(ref.path, n_vertices=len(cano))
-        out = rs.resynth_frame_arrays(fr, cano, parts, n)
-        assert tuple(out) == rs.FRAME_KEYS
+    for ref in list_resynth_frames(world["root"], SUBJECT):
+        fr = load_resynth_frame(ref.path, n_vertices=len(cano))
+        out = resynth_frame_arrays(fr, cano, parts, n)
+        assert tuple(out) == FRAME_KEYS
         t = out["vertex_transforms"]
         assert t.dtype == np.float32 and t.shape == (len(cano), 4, 4)
         np.testing.assert_array_equal(t[:, 3], np.broadcast_to([0, 0, 0, 1], (len(cano), 4)))
@@ -425,11 +450,11 @@ def test_frame_arrays_exact_transforms(world: dict[str, Any]) -> None:
         assert out["scan_vertices"].shape == (0, 3) and out["scan_faces"].shape == (0, 3)
         assert out["scan_faces"].dtype == np.int32 and out["scan_face_label"].shape == (0,)
     # SMPL-X axes kept: the same exactness
-    raw_body = rs.body_arrays_from_smplx(
-        rs.load_smplx_model(world["model_dir"]), rs.load_uv_assets(world["assets"]), world["cano"], False
+    raw_body = body_arrays_from_smplx(
+        load_smplx_model(world["model_dir"]), load_uv_assets(world["assets"]), world["cano"], False
     )
-    fr = rs.load_resynth_frame(ref.path)
-    out = rs.resynth_frame_arrays(fr, raw_body["canonical_vertices"], parts, n, to_freecloth_axes=False)
+    fr = load_resynth_frame(ref.path)
+    out = resynth_frame_arrays(fr, raw_body["canonical_vertices"], parts, n, to_freecloth_axes=False)
     posed = np.einsum("vij,vj->vi", out["vertex_transforms"][:, :3, :3], raw_body["canonical_vertices"])
     np.testing.assert_allclose(posed + out["vertex_transforms"][:, :3, 3], fr.body_verts, atol=1e-5)
 
@@ -439,12 +464,12 @@ def test_pose_summary() -> None:
     parts = np.repeat(np.arange(12), 20)
     truth = Rotation.from_rotvec(0.8 * rng.normal(size=(12, 3)) / np.sqrt(3))
     r = truth.as_matrix()[parts]
-    pose = rs.part_rotations(r, parts)
+    pose = part_rotations(r, parts)
     np.testing.assert_allclose(pose.reshape(12, 3), truth.as_rotvec(), atol=1e-5)
     eye = np.broadcast_to(np.eye(3), (len(parts), 3, 3))
-    np.testing.assert_allclose(rs.part_rotations(eye, parts), 0.0, atol=1e-7)
+    np.testing.assert_allclose(part_rotations(eye, parts), 0.0, atol=1e-7)
     # a part without vertices gets zeros
-    assert np.all(rs.part_rotations(r[parts != 3], parts[parts != 3]).reshape(12, 3)[3] == 0)
+    assert np.all(part_rotations(r[parts != 3], parts[parts != 3]).reshape(12, 3)[3] == 0)
 
 
 def test_cut_map(world: dict[str, Any], tmp_path: Path) -> None:
@@ -453,26 +478,26 @@ def test_cut_map(world: dict[str, Any], tmp_path: Path) -> None:
     path = tmp_path / "cut_map.pkl"
     with open(path, "wb") as fh:
         pickle.dump({SUBJECT: labels, "rp_other_posed_002": labels[:5]}, fh, protocol=2)
-    got = rs.load_cut_map(path, SUBJECT, n)
+    got = load_cut_map(path, SUBJECT, n)
     assert got.dtype == np.uint8 and np.array_equal(got, labels)
     with open(path, "wb") as fh:
         pickle.dump({SUBJECT: labels}, fh, protocol=5)
-    assert np.array_equal(rs.load_cut_map(path, SUBJECT, n), labels)
-    body = rs.resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
-    fr = rs.load_resynth_frame(rs.list_resynth_frames(world["root"], SUBJECT)[0].path)
-    out = rs.resynth_frame_arrays(fr, body["canonical_vertices"], body["vertex_parts"], n, bp_gt_label=got)
+    assert np.array_equal(load_cut_map(path, SUBJECT, n), labels)
+    body = resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
+    fr = load_resynth_frame(list_resynth_frames(world["root"], SUBJECT)[0].path)
+    out = resynth_frame_arrays(fr, body["canonical_vertices"], body["vertex_parts"], n, bp_gt_label=got)
     assert np.array_equal(out["bp_gt_label"], labels)
 
     with pytest.raises(FreeclothError) as e:
-        rs.load_cut_map(path, "rp_nobody_posed_000", n)
+        load_cut_map(path, "rp_nobody_posed_000", n)
     assert "rp_nobody_posed_000" in _one_line(e) and SUBJECT in str(e.value)
     with pytest.raises(FreeclothError) as e:
-        rs.load_cut_map(path, SUBJECT, n + 1)
+        load_cut_map(path, SUBJECT, n + 1)
     assert f"({n + 1},)" in _one_line(e)
     with open(path, "wb") as fh:
         pickle.dump({SUBJECT: labels + 3}, fh)
     with pytest.raises(FreeclothError) as e:
-        rs.load_cut_map(path, SUBJECT, n)
+        load_cut_map(path, SUBJECT, n)
     assert "0, 1 or 2" in _one_line(e)
 
     sentinel = tmp_path / "pwned"
@@ -484,13 +509,13 @@ def test_cut_map(world: dict[str, Any], tmp_path: Path) -> None:
     with open(path, "wb") as fh:
         pickle.dump({SUBJECT: Evil()}, fh)
     with pytest.raises(FreeclothError) as e:
-        rs.load_cut_map(path, SUBJECT, n)
+        load_cut_map(path, SUBJECT, n)
     assert str(path) in _one_line(e) and "refusing" in str(e.value)
     assert not sentinel.exists()
 
 
 def test_frame_errors(world: dict[str, Any], tmp_path: Path) -> None:
-    src = rs.list_resynth_frames(world["root"], SUBJECT)[0].path
+    src = list_resynth_frames(world["root"], SUBJECT)[0].path
     z = dict(np.load(src))
     n_v = len(world["v"])
 
@@ -507,50 +532,50 @@ def test_frame_errors(world: dict[str, Any], tmp_path: Path) -> None:
 
     p = write("no_n.npz", scan_n=None)
     with pytest.raises(FreeclothError) as e:
-        rs.load_resynth_frame(p, n_v)
+        load_resynth_frame(p, n_v)
     msg = _one_line(e)
     assert str(p) in msg and "'scan_n'" in msg
     s = len(z["scan_pc"])
     p = write("short_n.npz", scan_n=z["scan_n"][:-1])
     with pytest.raises(FreeclothError) as e:
-        rs.load_resynth_frame(p, n_v)
+        load_resynth_frame(p, n_v)
     msg = _one_line(e)
     assert str(p) in msg and "scan_n" in msg and f"({s}, 3)" in msg
     p = write("vt34.npz", vtransf=np.zeros((n_v, 3, 4)))
     with pytest.raises(FreeclothError) as e:
-        rs.load_resynth_frame(p, n_v)
+        load_resynth_frame(p, n_v)
     msg = _one_line(e)
     assert "vtransf" in msg and f"({n_v}, 3, 3) or ({n_v}, 4, 4)" in msg
     p = write("verts.npz")
     with pytest.raises(FreeclothError) as e:
-        rs.load_resynth_frame(p, n_v + 1)
+        load_resynth_frame(p, n_v + 1)
     assert "body_verts" in _one_line(e) and f"({n_v + 1}, 3)" in str(e.value)
     p = write("nan.npz", scan_pc=np.full_like(z["scan_pc"], np.nan))
     with pytest.raises(FreeclothError) as e:
-        rs.load_resynth_frame(p, n_v)
+        load_resynth_frame(p, n_v)
     assert "scan_pc" in _one_line(e)
     (tmp_path / "broken.npz").write_bytes(b"not a zip")
     with pytest.raises(FreeclothError) as e:
-        rs.load_resynth_frame(tmp_path / "broken.npz")
+        load_resynth_frame(tmp_path / "broken.npz")
     assert "broken.npz" in _one_line(e)
 
 
 def test_missing_folders(world: dict[str, Any], tmp_path: Path) -> None:
     with pytest.raises(FreeclothError) as e:
-        rs.list_resynth_frames(tmp_path / "no_root", SUBJECT)
+        list_resynth_frames(tmp_path / "no_root", SUBJECT)
     assert "no_root" in _one_line(e)
     with pytest.raises(FreeclothError) as e:
-        rs.list_resynth_frames(world["root"], "rp_missing_posed_000")
+        list_resynth_frames(world["root"], "rp_missing_posed_000")
     assert str(world["root"] / "rp_missing_posed_000") in _one_line(e)
     (tmp_path / SUBJECT / "train").mkdir(parents=True)
     with pytest.raises(FreeclothError) as e:
-        rs.list_resynth_frames(tmp_path, SUBJECT)
+        list_resynth_frames(tmp_path, SUBJECT)
     assert str(tmp_path / SUBJECT / "train") in _one_line(e) and "no " in str(e.value)
     np.savez(tmp_path / SUBJECT / "train" / f"{SUBJECT}.x.000001.npz", a=np.zeros(1))
     with pytest.raises(FreeclothError) as e:
-        rs.list_resynth_frames(tmp_path, SUBJECT)
+        list_resynth_frames(tmp_path, SUBJECT)
     assert str(tmp_path / SUBJECT / "test") in _one_line(e)
-    assert len(rs.list_resynth_frames(tmp_path, SUBJECT, splits=("train",))) == 1
+    assert len(list_resynth_frames(tmp_path, SUBJECT, splits=("train",))) == 1
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -560,21 +585,21 @@ def test_missing_folders(world: dict[str, Any], tmp_path: Path) -> None:
 def test_poisson_sphere() -> None:
     center = np.array([0.1, -0.2, 1.0])
     pts, nrm = _sphere_points(8000, 0.3, seed=5, center=center)
-    v, f = rs.scan_mesh_from_points(pts.astype(np.float32), nrm.astype(np.float32), depth=7)
+    v, f = scan_mesh_from_points(pts.astype(np.float32), nrm.astype(np.float32), depth=7)
     assert v.dtype == np.float32 and f.dtype == np.int32 and len(f) > 1000
     assert f.min() == 0 and f.max() == len(v) - 1
     r = np.linalg.norm(v.astype(np.float64) - center, axis=1)
     assert np.abs(r - 0.3).max() < 3e-3
     mesh = trimesh.Trimesh(v, f, process=False)
     assert mesh.is_watertight  # nothing trimmed on a closed, densely sampled surface
-    v2, f2 = rs.scan_mesh_from_points(pts.astype(np.float32), nrm.astype(np.float32), depth=7)
+    v2, f2 = scan_mesh_from_points(pts.astype(np.float32), nrm.astype(np.float32), depth=7)
     assert np.array_equal(v, v2) and np.array_equal(f, f2)  # deterministic (single-threaded Poisson)
 
 
 def test_poisson_trims_membranes() -> None:
     pts, nrm = _sphere_points(12000, 0.3, seed=6)
     keep = pts[:, 2] > 0.0  # an open hemisphere: Poisson closes it, the trim removes what no point supports
-    v, f = rs.scan_mesh_from_points(pts[keep], nrm[keep], depth=7)
+    v, f = scan_mesh_from_points(pts[keep], nrm[keep], depth=7)
     dist, _ = cKDTree(pts[keep]).query(v[f].mean(axis=1).astype(np.float64))
     spacing = np.median(cKDTree(pts[keep]).query(pts[keep], k=2)[0][:, 1])
     assert dist.max() <= max(0.01, 6 * spacing) + 1e-6  # the default trim distance
@@ -582,19 +607,19 @@ def test_poisson_trims_membranes() -> None:
     r = np.linalg.norm(v.astype(np.float64), axis=1)
     assert np.abs(r - 0.3)[v[:, 2] > 0.05].max() < 3e-3  # away from the open rim: on the sphere
     with pytest.raises(FreeclothError):
-        rs.scan_mesh_from_points(pts[:5], nrm[:5])
+        scan_mesh_from_points(pts[:5], nrm[:5])
 
 
 def test_frame_with_mesh(world: dict[str, Any]) -> None:
-    body = rs.resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
-    refs = rs.list_resynth_frames(world["root"], SUBJECT)
-    fr = rs.load_resynth_frame(refs[1].path)
+    body = resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
+    refs = list_resynth_frames(world["root"], SUBJECT)
+    fr = load_resynth_frame(refs[1].path)
     c_smplx = np.array([0.0, 0.5, 0.2])
     pts, nrm = _sphere_points(4000, 0.3, seed=7, center=c_smplx)
-    fr = rs.ResynthFrame(
+    fr = ResynthFrame(
         fr.body_verts, fr.rotations, pts.astype(np.float32), nrm.astype(np.float32), fr.scan_name, fr.path
     )
-    out = rs.resynth_frame_arrays(
+    out = resynth_frame_arrays(
         fr, body["canonical_vertices"], body["vertex_parts"], len(body["bp_face"]), with_mesh=True, mesh_depth=6
     )
     sv, sf = out["scan_vertices"], out["scan_faces"]
@@ -607,22 +632,22 @@ def test_frame_with_mesh(world: dict[str, Any]) -> None:
 
 def test_artifact_round_trip_and_preview(world: dict[str, Any], tmp_path: Path) -> None:
     """The body arrays go through the body artifact's writer/reader and preview; frames through point_transforms."""
-    from pipeline.body import body_points_of, load_body_arrays
-    from pipeline.bodypoints import point_transforms
-    from pipeline.io import save_npz
-    from pipeline.parts import parts_image
+    from pipeline.body.arrays import body_points_of, load_body_arrays
+    from pipeline.body.parts import parts_image
+    from pipeline.body.points import point_transforms
+    from pipeline.engine.io import save_npz
 
     assert np.isclose(np.linalg.det(A), 1.0) and np.allclose(A @ A.T, np.eye(3))
-    arrays = rs.resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
+    arrays = resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)
     save_npz(tmp_path / "body.npz", **arrays)
     back = load_body_arrays(tmp_path / "body.npz")
     for k in BODY_KEYS:
         np.testing.assert_array_equal(back[k], arrays[k])
     img = parts_image(back["canonical_vertices"], back["faces"], back["corner_uvs"], back["vertex_parts"], size=64)
     assert img.dtype == np.uint8 and img.shape[1] == 3 * 64
-    ref = rs.list_resynth_frames(world["root"], SUBJECT)[0]
-    fr = rs.resynth_frame_arrays(
-        rs.load_resynth_frame(ref.path), back["canonical_vertices"], back["vertex_parts"], len(back["bp_face"])
+    ref = list_resynth_frames(world["root"], SUBJECT)[0]
+    fr = resynth_frame_arrays(
+        load_resynth_frame(ref.path), back["canonical_vertices"], back["vertex_parts"], len(back["bp_face"])
     )
     bp = body_points_of(back, resolution=RES)
     t = point_transforms(fr["vertex_transforms"], back["faces"], bp, back["canonical_vertices"])
@@ -635,8 +660,8 @@ def test_resynth_subject_through_the_dag(world: dict[str, Any], tmp_path: Path) 
     """A ReSynth manifest runs body -> frames -> render -> segment -> cutmap -> shards on files in the real formats."""
     import yaml
 
-    from pipeline.engine import Cache, verify
-    from pipeline.stages import PIPELINE
+    from pipeline.dag import PIPELINE
+    from pipeline.engine.cache import Cache, verify
     from pipeline.subject import load_subject
 
     manifest = {

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.errors import FreeclothError
-from pipeline.sam import (
+from pipeline.stages.sam import (
     PIXEL_MEAN,
     PIXEL_STD,
     SamOnnx,

@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.anny_body import AnnyBody
-from pipeline.body import build_body_arrays
-from pipeline.garments import GarmentSpec, garment_rig
-from pipeline.geometry import barycentric_interpolate, face_areas
-from pipeline.io import npz_bytes
-from pipeline.parts import UNCLOTHED_PARTS, Part
-from pipeline.poses import random_poses, walk_cycle
-from pipeline.scan import (
+from pipeline.body.anny import AnnyBody
+from pipeline.body.arrays import build_body_arrays
+from pipeline.body.geometry import barycentric_interpolate, face_areas
+from pipeline.body.parts import UNCLOTHED_PARTS, Part
+from pipeline.body.sdf import signed_distance
+from pipeline.engine.io import npz_bytes
+from pipeline.sources.demo.garments import GarmentSpec, garment_rig
+from pipeline.sources.demo.poses import random_poses, walk_cycle
+from pipeline.sources.demo.scan import (
     FRAME_ARRAYS,
     FRAME_KEYS,
     _clip_at_plane,
@@ -22,7 +23,6 @@ from pipeline.scan import (
     fast_vertex_normals,
     frames_contact_sheet,
 )
-from pipeline.sdf import signed_distance
 
 TYPES = ("skirt", "dress", "longdress")
 N_POINTS = 20000

@@ -9,10 +9,10 @@ import pytest
 import torch
 import trimesh
 
-from pipeline import sdf as sdf_mod
-from pipeline.anny_body import AnnyBody
-from pipeline.geometry import vertex_normals
-from pipeline.sdf import BodySDF, signed_distance
+from pipeline.body import sdf as sdf_mod
+from pipeline.body.anny import AnnyBody
+from pipeline.body.geometry import vertex_normals
+from pipeline.body.sdf import BodySDF, signed_distance
 
 R = 0.5
 

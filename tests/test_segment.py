@@ -1,15 +1,15 @@
-"""pipeline.segment: geometric and SAM loose-garment segmentation of the front/back renders (synthetic scene)."""
+"""pipeline.stages.segment: geometric and SAM loose-garment segmentation of the front/back renders (synthetic scene)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pipeline.cutmap import synthetic_scene
+from pipeline.engine.io import load_npz, save_npz
 from pipeline.errors import FreeclothError
-from pipeline.io import load_npz, save_npz
-from pipeline.render import render_views
-from pipeline.segment import (
+from pipeline.sources.synthetic import synthetic_scene
+from pipeline.stages.render import render_views
+from pipeline.stages.segment import (
     GeometricParams,
     GeometricSegmenter,
     SamParams,
@@ -142,7 +142,7 @@ def test_missing_inputs_name_the_array(scene: tuple[dict, dict, dict]) -> None:
 
 
 class FakeSam:
-    """Stands in for pipeline.sam.SamOnnx: records the prompts and answers with a fixed mask."""
+    """Stands in for pipeline.stages.sam.SamOnnx: records the prompts and answers with a fixed mask."""
 
     def __init__(self, answer: dict[str, np.ndarray]) -> None:
         self.answer = answer
@@ -150,7 +150,7 @@ class FakeSam:
         self._current = ""
 
     def embed(self, image: np.ndarray) -> object:
-        from pipeline.sam import ImageEmbedding
+        from pipeline.stages.sam import ImageEmbedding
 
         assert image.dtype == np.uint8 and image.ndim == 3
         # front and back renders differ (mirrored): tell them apart by the image itself
@@ -158,7 +158,7 @@ class FakeSam:
         return ImageEmbedding(np.zeros((1, 256, 64, 64), np.float32), image.shape[:2], (1024, 1024))
 
     def predict(self, embedding, points_xy, labels, mask_input=None, box_xyxy=None):  # type: ignore[no-untyped-def]
-        from pipeline.sam import SamPrediction
+        from pipeline.stages.sam import SamPrediction
 
         self.calls.append((np.asarray(points_xy), np.asarray(labels)))
         m = self.answer[self._current]
@@ -166,7 +166,7 @@ class FakeSam:
 
 
 def test_sam_segmenter_prompts_and_result(scene: tuple[dict, dict, dict]) -> None:
-    from pipeline.render import view_image
+    from pipeline.stages.render import view_image
 
     body, frame, views = scene
     gt = gt_loose_masks(views, frame["scan_face_label"])
@@ -189,7 +189,7 @@ def test_sam_segmenter_prompts_and_result(scene: tuple[dict, dict, dict]) -> Non
 
 
 def test_sam_segmenter_keeps_the_prior_when_sam_disagrees(scene: tuple[dict, dict, dict]) -> None:
-    from pipeline.render import view_image
+    from pipeline.stages.render import view_image
 
     body, frame, views = scene
     wrong = {
@@ -228,7 +228,7 @@ def test_masks_npz_round_trip(scene: tuple[dict, dict, dict], tmp_path) -> None:
 
 
 def test_no_loose_garment_gives_empty_masks(scene: tuple[dict, dict, dict]) -> None:
-    from pipeline.cutmap import GENERATED, compute_cutmap
+    from pipeline.stages.cutmap import GENERATED, compute_cutmap
 
     body, frame, _ = scene
     keep = frame["scan_face_label"] != 2

@@ -12,9 +12,9 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from model.data import FrameDataset, FrameStream, ShardReader, collate
+from model.train.data import FrameDataset, FrameStream, ShardReader, collate
 from pipeline.errors import ArtifactError
-from pipeline.shards import SCHEMA_VERSION, write_split
+from pipeline.stages.shards import SCHEMA_VERSION, write_split
 
 N, V, S, P = 500, 120, 300, 9
 
@@ -143,7 +143,7 @@ def test_missing_split_file(tmp_path: Path) -> None:
 def test_fixed_size_list_zero_copy() -> None:
     a = np.arange(12, dtype=np.float32).reshape(4, 3)
     arr = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), 3)
-    from model.data import _column_numpy
+    from model.train.data import _column_numpy
 
     got = _column_numpy(pa.chunked_array([arr]), "xyz")
     np.testing.assert_array_equal(got, a)

@@ -14,9 +14,10 @@ import pytest
 import torch
 from test_freecloth_model import session_synthetic_shards
 
-from model.config import ModelConfig, parameter_counts
-from model.data import TRAIN_COLUMNS, FrameDataset, collate
-from model.train import (
+from commands.train import make_config, train_command
+from model.net.config import ModelConfig, parameter_counts
+from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
+from model.train.loop import (
     CHECKPOINT,
     METRICS,
     TrainConfig,
@@ -27,9 +28,8 @@ from model.train import (
     step_flips,
     train,
 )
-from model.train_cli import make_config, train_command
+from pipeline.engine.io import read_json, write_json
 from pipeline.errors import FreeclothError
-from pipeline.io import read_json, write_json
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,4 @@
-"""pipeline.render: orthographic front/back ray casting of the scan (hit points, normals, faces, cameras)."""
+"""pipeline.stages.render: orthographic front/back ray casting of the scan (hit points, normals, faces, cameras)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from pipeline.engine.io import load_npz, save_npz
 from pipeline.errors import FreeclothError
-from pipeline.io import load_npz, save_npz
-from pipeline.render import (
+from pipeline.stages.render import (
     camera_arrays,
     camera_from_arrays,
     frame_cameras,

@@ -1,0 +1,72 @@
+"""``freecloth cutmap``: build the DAG up to the cut map, print label counts and accuracy, optionally the PNG."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import FreeclothError
+from pipeline.subject import SegmentParams, Subject, find_subject
+
+LABEL_NAMES = ("unclothed", "deformed", "generated")
+
+
+def with_segmenter(subject: Subject, segmenter: str | None, encoder: Path | None, decoder: Path | None) -> Subject:
+    """The subject with CLI/env overrides of its segment parameters (flags beat env vars beat the manifest)."""
+    seg = subject.stages.segment
+    enc = encoder or _env_path("FREECLOTH_SAM_ENCODER") or seg.sam_encoder
+    dec = decoder or _env_path("FREECLOTH_SAM_DECODER") or seg.sam_decoder
+    for flag, p in (("--sam-encoder", enc), ("--sam-decoder", dec)):
+        if p is not None and not Path(p).is_file():
+            raise FreeclothError(f"{p}: file not found ({flag})")
+    if segmenter not in (None, "geometric", "sam"):
+        raise FreeclothError(f"--segmenter: '{segmenter}' is not one of geometric, sam")
+    new = SegmentParams(backend=segmenter or seg.backend, sam_encoder=enc, sam_decoder=dec)
+    stages = subject.stages.model_copy(update={"segment": new})
+    return subject.model_copy(update={"stages": stages})
+
+
+def _env_path(name: str) -> Path | None:
+    v = os.environ.get(name)
+    return Path(v) if v else None
+
+
+def cutmap_command(
+    subject_id: str,
+    viz: bool,
+    segmenter: str | None,
+    sam_encoder: Path | None,
+    sam_decoder: Path | None,
+    out: Path | None,
+    cache: Any,
+    reporter_cls: Any,
+    console: Any,
+) -> None:
+    from pipeline.dag import PIPELINE
+
+    subject = with_segmenter(find_subject(subject_id), segmenter, sam_encoder, sam_decoder)
+    with reporter_cls() as rep:
+        results = PIPELINE.run(subject, cache, ["cutmap"], reporter=rep, workers=2)
+    art = results["cutmap"].artifact
+    stats = art.manifest.get("stats", {})
+    counts = stats.get("counts", {})
+    total = sum(counts.values()) or 1
+    console.print(f"cut map of {subject.id} ({results['segment'].artifact.manifest['params']['backend']} segmenter):")
+    for i, name in enumerate(LABEL_NAMES):
+        n = counts.get(str(i), 0)
+        console.print(f"  {i} {name:<10} {n:6d} body points ({100 * n / total:5.1f} %)")
+    acc = stats.get("accuracy")
+    if acc:
+        console.print(
+            f"  vs ground truth: IoU generated {acc['iou_generated']:.3f}, IoU unclothed {acc['iou_unclothed']:.3f}, "
+            f"IoU deformed {acc['iou_deformed']:.3f}, accuracy {acc['accuracy']:.3f}"
+        )
+    if viz:
+        png = art.file("cutmap.png")
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(png, out)
+            png = out
+        console.print(f"cut-map PNG: {png}")

@@ -1,0 +1,150 @@
+"""``freecloth inspect``: what is cached, an artifact's manifest, Parquet schema and row counts, PNG sizes, --verify."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from pipeline.engine.cache import Artifact, Cache, verify
+from pipeline.errors import FreeclothError
+
+
+def resolve_targets(cache: Cache, target: str | None) -> list[Artifact]:
+    """None -> every artifact; 'SUBJECT' -> its latest artifact per stage; 'SUBJECT/STAGE'; or a key prefix."""
+    if target is None:
+        return cache.artifacts()
+    refs = cache.refs()
+    subj, _, stage = target.partition("/")
+    if subj in refs:
+        stages = refs[subj]
+        if stage:
+            if stage not in stages:
+                raise FreeclothError(f"{target}: subject '{subj}' has no '{stage}' artifact (has: {', '.join(stages)})")
+            stages = {stage: stages[stage]}
+        arts = [cache.get(st, k) for st, k in stages.items()]
+        missing = [f"{st}/{k[:12]}" for (st, k), a in zip(stages.items(), arts, strict=True) if a is None]
+        if missing:
+            raise FreeclothError(f"{target}: referenced artifact(s) missing from the cache: {', '.join(missing)}")
+        return [a for a in arts if a is not None]
+    if all(c in "0123456789abcdef" for c in target) and len(target) >= 4:
+        return [cache.find(target)]
+    known = ", ".join(sorted(refs)) or "none"
+    raise FreeclothError(f"{target}: not a cached subject (cached: {known}) nor an artifact key prefix")
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000  # type: ignore[assignment]
+    return str(n)
+
+
+def summary(a: Artifact) -> dict[str, Any]:
+    m = a.manifest
+    files = m.get("files", {})
+    return {
+        "subject": m.get("subject"),
+        "stage": a.stage,
+        "key": a.key,
+        "size": sum(f["size"] for f in files.values()),
+        "files": len(files),
+        "created_at": m.get("created_at"),
+        "wall_seconds": m.get("wall_seconds"),
+        "path": str(a.path),
+    }
+
+
+def details(a: Artifact) -> dict[str, Any]:
+    """Manifest plus what the files say about themselves: Parquet schema and row counts, PNG sizes."""
+    import pyarrow.parquet as pq
+
+    out: dict[str, Any] = {"manifest": a.manifest, "parquet": {}, "images": {}}
+    for p in sorted(a.path.rglob("*.parquet")):
+        try:
+            meta = pq.read_metadata(p)
+        except Exception as e:
+            out["parquet"][p.relative_to(a.path).as_posix()] = {"error": f"{p}: unreadable Parquet ({e})"}
+            continue
+        out["parquet"][p.relative_to(a.path).as_posix()] = {
+            "rows": meta.num_rows,
+            "row_groups": meta.num_row_groups,
+            "schema": str(pq.read_schema(p)).split("\n-- schema metadata")[0],
+        }
+    for p in sorted(a.path.rglob("*.png")):
+        out["images"][p.relative_to(a.path).as_posix()] = _png_size(p)
+    return out
+
+
+def _png_size(p: Path) -> list[int]:
+    with open(p, "rb") as f:
+        head = f.read(24)
+    if head[:8] != b"\x89PNG\r\n\x1a\n":
+        return []
+    return [int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")]
+
+
+def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out: bool, viz: bool, console: Any) -> int:
+    arts = resolve_targets(cache, target)
+    if do_verify:
+        problems = {a.key: verify(a) for a in arts}
+        bad = {k: v for k, v in problems.items() if v}
+        if json_out:
+            print(json.dumps({"checked": len(arts), "problems": bad}, indent=2))
+        else:
+            for v in bad.values():
+                for line in v:
+                    console.print(f"[red]changed[/red] {line}")
+            console.print(f"verified {len(arts)} artifact(s): {'all intact' if not bad else f'{len(bad)} changed'}")
+        return 1 if bad else 0
+    if viz:
+        from commands.previews import preview_png
+
+        for a in arts:
+            console.print(f"{a.stage}: {preview_png(a)}")
+        return 0
+    if target is None:
+        rows = [summary(a) for a in arts]
+        if json_out:
+            print(json.dumps(rows, indent=2))
+            return 0
+        from rich.table import Table
+
+        t = Table(title=f"artifacts in {cache.root}")
+        for c in ("subject", "stage", "key", "size", "files", "created"):
+            t.add_column(c)
+        for r in rows:
+            t.add_row(
+                str(r["subject"]), r["stage"], r["key"][:12], _size(r["size"]), str(r["files"]), str(r["created_at"])
+            )
+        console.print(t)
+        return 0
+    infos = [{**summary(a), **details(a)} for a in arts]
+    if json_out:
+        print(json.dumps(infos if len(infos) > 1 else infos[0], indent=2))
+        return 0
+    for info in infos:
+        m = info["manifest"]
+        console.rule(f"{info['stage']} {info['key'][:12]}  ({info['subject']})")
+        console.print(f"path: {info['path']}")
+        console.print(
+            f"size: {_size(info['size'])} in {info['files']} files; built in {m.get('wall_seconds')} s "
+            f"at {m.get('created_at')}"
+        )
+        console.print(f"params: {json.dumps(m.get('params'), sort_keys=True)}")
+        ins = ", ".join(f"{n}={v['key'][:12]}" for n, v in m.get("inputs", {}).items()) or "-"
+        console.print(f"inputs: {ins}")
+        if m.get("stats"):
+            console.print(f"stats: {json.dumps(m['stats'], sort_keys=True)}")
+        for rel, pq_info in info["parquet"].items():
+            if "error" in pq_info:
+                console.print(f"[red]{pq_info['error']}[/red]")
+                continue
+            console.print(f"parquet {rel}: {pq_info['rows']} rows in {pq_info['row_groups']} row groups")
+        if info["parquet"]:
+            first = next(v for v in info["parquet"].values() if "schema" in v)
+            console.print("schema:\n" + first["schema"])
+        for rel, wh in info["images"].items():
+            console.print(f"image {rel}: {wh[0]}x{wh[1]}" if wh else f"image {rel}: not a PNG")
+    return 0

@@ -1,0 +1,166 @@
+"""`freecloth train SUBJECT`: preprocess what is missing, build the model, report parameters (`--dry-run`), train.
+
+Config precedence: the preset (`--preset tiny|paper`) < the `--config FILE` overrides (YAML/JSON mapping of
+`model.train.loop.TrainConfig` fields, nested for `loss` and `model`) < the flags (`--epochs`; `--seed` and `--device`
+when they differ from their defaults or the file does not set them; `--ablation deform-only`). With `--resume` and no
+`--config`, the run's stored config is used (the flags may still change `epochs` and `device`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from model.net.config import SMPLX_N_VERTICES, ModelConfig, parameter_counts
+from model.train.loop import (
+    ABLATIONS,
+    CHECKPOINT,
+    TrainConfig,
+    TrainResult,
+    load_checkpoint,
+    load_config_file,
+    resolve_device,
+)
+from pipeline.errors import FreeclothError
+
+SMPLX_N_POINTS = 47911  # SMPL-X body points of the 256² UV map (REFERENCE §1)
+ANNY_N_VERTICES = 13348  # anny "anny-noeyes-notongue" (pipeline.body.anny)
+ANNY_N_POINTS = 40898  # anny body points of the 256² UV raster (pipeline.body.points.rasterize_uv)
+PAPER_PARAMETERS = 10.83e6  # paper, efficiency table
+MODULES = ("local_encoder", "decoder", "part_encoder", "generator")
+
+
+def make_config(
+    preset: str,
+    config: Path | None = None,
+    epochs: int | None = None,
+    device: str = "auto",
+    ablation: str | None = None,
+    seed: int = 0,
+    base: TrainConfig | None = None,
+) -> TrainConfig:
+    """The run's `TrainConfig` (see the module docstring for the precedence); errors are `FreeclothError`s."""
+    if preset not in ("paper", "tiny"):
+        raise FreeclothError(f"--preset: unknown preset '{preset}' (known: paper, tiny)")
+    if ablation is not None and ablation not in ABLATIONS:
+        raise FreeclothError(f"--ablation: unknown ablation '{ablation}' (known: {', '.join(ABLATIONS)})")
+    cfg = base if base is not None else TrainConfig.from_preset(preset)
+    file_fields: dict[str, Any] = {}
+    if config is not None:
+        file_fields = load_config_file(config)
+        if "preset" in file_fields and file_fields["preset"] != preset:
+            raise FreeclothError(f"{config}: preset: '{file_fields['preset']}' disagrees with --preset {preset}")
+        cfg = cfg.with_overrides(file_fields, source=str(config))
+    flags: dict[str, Any] = {}
+    if epochs is not None:
+        flags["epochs"] = epochs
+    # --seed / --device win when given explicitly (not their defaults), else the file's (or stored) value stays
+    if seed != 0 or (base is None and "seed" not in file_fields):
+        flags["seed"] = seed
+    if device != "auto" or (base is None and "device" not in file_fields):
+        flags["device"] = device
+    if ablation == "deform-only":
+        flags["deform_only"] = True
+    return cfg.with_overrides(flags, source="command line") if flags else cfg
+
+
+def _module_counts(counts: dict[str, int], deform_only: bool) -> dict[str, int]:
+    out = {k: counts[k] for k in MODULES}
+    if deform_only:
+        out["part_encoder"] = out["generator"] = 0
+    out["networks"] = sum(out[k] for k in MODULES)
+    out["garment_codes"] = counts["garment_codes"]
+    out["total"] = out["networks"] + out["garment_codes"]
+    return out
+
+
+def parameter_report(cfg: TrainConfig, model: Any, n_points: int) -> dict[str, dict[str, int]]:
+    """Parameter counts per module: the built model (the chosen preset at the subject's sizes) and the paper
+    config at SMPL-X and at anny sizes (same ablation). Keys: column name → module → count."""
+    paper = ModelConfig.paper()
+    smplx = _module_counts(parameter_counts(paper, SMPLX_N_VERTICES), cfg.deform_only)
+    anny = _module_counts(parameter_counts(paper, ANNY_N_VERTICES), cfg.deform_only)
+    own = model.parameter_counts()
+    own = {k: own[k] for k in (*MODULES, "networks", "garment_codes", "total")}
+    return {
+        f"{cfg.run_name} @ subject (V={model.n_vertices}, N={n_points})": own,
+        f"paper @ SMPL-X (V={SMPLX_N_VERTICES}, N={SMPLX_N_POINTS})": smplx,
+        f"paper @ anny (V={ANNY_N_VERTICES}, N={ANNY_N_POINTS})": anny,
+    }
+
+
+def print_parameter_report(report: dict[str, dict[str, int]], model: Any, console: Any | None) -> None:
+    if console is None:
+        return
+    from rich.table import Table
+
+    table = Table(title="parameters")
+    table.add_column("module")
+    for col in report:
+        table.add_column(col, justify="right")
+    for row in (*MODULES, "networks", "garment_codes", "total"):
+        table.add_row(row, *(f"{report[c][row]:,}" for c in report))
+    console.print(table)
+    smplx = list(report.values())[1]
+    for name in ("networks", "total"):
+        dev = smplx[name] / PAPER_PARAMETERS - 1.0
+        ok = "within" if abs(dev) <= 0.10 else "OUTSIDE"
+        console.print(
+            f"paper @ SMPL-X {name}: {smplx[name] / 1e6:.2f} M, {dev:+.1%} vs the paper's 10.83 M ({ok} ±10 %)"
+        )
+    counts = model.branch_counts()
+    console.print(
+        "output points: "
+        + ", ".join(f"{k} {v:,}" for k, v in counts.items())
+        + f" = {sum(counts.values()):,} per frame"
+    )
+
+
+def train_command(
+    subject: str,
+    preset: str = "tiny",
+    config: Path | None = None,
+    epochs: int | None = None,
+    device: str = "auto",
+    resume: bool = False,
+    ablation: str | None = None,
+    run_dir: Path | None = None,
+    dry_run: bool = False,
+    seed: int = 0,
+    cache: Any = None,
+    run_dag: Callable[..., dict[str, Any]] | None = None,
+    console: Any | None = None,
+) -> TrainResult | dict[str, dict[str, int]]:
+    """The `freecloth train` command. Returns the `TrainResult`, or the parameter report with `dry_run`."""
+    cfg = make_config(preset, config, epochs, device, ablation, seed)
+    resolve_device(cfg.device)  # fail before any preprocessing
+    if run_dag is None:
+        raise FreeclothError("train: no preprocessing runner given")
+    dag = run_dag(subject, ["shards"])
+    shards_dir = Path(dag["results"]["shards"].artifact.path)
+    subject_id = str(getattr(dag.get("subject"), "id", subject))
+    if run_dir is None:
+        if cache is None:
+            raise FreeclothError("train: no --run-dir and no cache to put the run in")
+        run_dir = Path(cache.root) / "runs" / f"{subject_id}-{cfg.run_name}"
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / CHECKPOINT
+    if resume:
+        if not ckpt_path.is_file():
+            raise FreeclothError(f"{run_dir}: nothing to resume (no {CHECKPOINT}); train without --resume first")
+        if config is None:  # continue with the stored config; flags may change epochs/device
+            stored = TrainConfig.model_validate(load_checkpoint(ckpt_path)["config"])
+            cfg = make_config(preset, None, epochs, device, ablation, seed, base=stored)
+    from model.train.loop import build_model, train
+
+    if dry_run:
+        model = build_model(cfg, shards_dir, "cpu")
+        report = parameter_report(cfg, model, model.n_body_points)
+        print_parameter_report(report, model, console)
+        return report
+    if not resume and ckpt_path.is_file():
+        raise FreeclothError(
+            f"{run_dir}: holds a trained run ({CHECKPOINT}); pass --resume, or --run-dir for a new one"
+        )
+    return train(cfg, shards_dir, run_dir, resume=resume, console=console, subject=subject_id)

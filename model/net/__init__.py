@@ -1,0 +1,1 @@
+"""The network: pure-torch point ops, PointNet++ encoders, the POP decoder, the folding generator, FreeCloth."""

@@ -1,0 +1,265 @@
+"""Model configuration: frozen dataclasses with the official FreeCloth sizes (`paper`) and a CPU-test preset (`tiny`).
+
+The `paper` preset reproduces the official implementation's module sizes; at SMPL-X sizes its four modules (local pose
+encoder, pose decoder, part-aware pose encoder, generator) total 10,826,644 parameters, the paper's 10.83 M (garment
+codes excluded: they add `n_vertices * code_dim + code_dim`, 670,464 for SMPL-X's 10,475 vertices).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+from pipeline.errors import FreeclothError
+
+SMPLX_N_VERTICES = 10475
+
+
+@dataclass(frozen=True)
+class SALayerSpec:
+    """One PointNet++ set-abstraction level: FPS to `npoint` centres, ball query (`radius` m, `nsample` neighbours)
+    on the grouping coordinates, shared MLP with output widths `mlp` (the input width is derived), max-pool."""
+
+    npoint: int
+    radius: float
+    nsample: int
+    mlp: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class LocalEncoderConfig:
+    """PointNet++ local pose encoder E_d: canonical vertices as the point cloud, cat(canonical, posed) xyz as features.
+
+    `fp_mlps` lists the feature-propagation MLP output widths from the deepest level back to the input points
+    (one entry per SA level); the code width is `fp_mlps[-1][-1]`.
+    """
+
+    in_features: int = 6
+    sa: tuple[SALayerSpec, ...] = (
+        SALayerSpec(2048, 0.1, 32, (32, 32, 64)),
+        SALayerSpec(512, 0.2, 32, (64, 64, 128)),
+        SALayerSpec(128, 0.4, 32, (128, 128, 256)),
+        SALayerSpec(32, 0.8, 32, (256, 256, 512)),
+    )
+    fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 256), (256, 128), (128, 128, 128))
+    use_xyz: bool = True
+
+    @property
+    def out_dim(self) -> int:
+        return self.fp_mlps[-1][-1]
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """POP pose decoder: input pose code + canonical xyz (3) + canonical normal (3) + local + global garment code."""
+
+    pose_dim: int = 128
+    code_dim: int = 64
+    hidden: int = 256
+
+    @property
+    def in_dim(self) -> int:
+        return self.pose_dim + 3 + 3 + 2 * self.code_dim
+
+
+@dataclass(frozen=True)
+class PartEncoderConfig:
+    """Structure-aware pose encoder E_g: one PointNet++ shared by the leg parts (grouping on canonical xyz, features
+    posed xyz + posed normal), max-pooled per part, plus a global PointNet on all posed points (xyz + normal)."""
+
+    n_parts: int = 4
+    in_features: int = 6
+    sa: tuple[SALayerSpec, ...] = (
+        SALayerSpec(512, 0.1, 32, (32, 32, 64)),
+        SALayerSpec(128, 0.2, 32, (64, 64, 128)),
+        SALayerSpec(32, 0.4, 32, (128, 128, 256)),
+        SALayerSpec(8, 0.8, 32, (256, 256, 256)),
+    )
+    use_xyz: bool = False
+    global_mlp: tuple[int, ...] = (64, 128, 256)
+    global_out: int = 256
+    use_se: bool = True
+    se_reduction: int = 16
+
+    @property
+    def part_dim(self) -> int:
+        return self.sa[-1].mlp[-1]
+
+    @property
+    def style_dim(self) -> int:
+        return self.part_dim + self.global_out
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """SpareNet-style folding generator: `n_primitives` grids of `grid` = (rows, cols) points folded by per-primitive
+    decoders 2 → b → b//2 → b//4 → 6 (b = `bottleneck`) with AdaIN from the part style; xyz = centre + scale · tanh."""
+
+    n_primitives: int = 8
+    grid: tuple[int, int] = (32, 64)
+    style_dim: int = 512
+    bottleneck: int = 1026
+    mlp_hidden: int = 512
+    use_se: bool = True
+    se_reduction: int = 16
+    xyz_scale: float = 1.0
+    xyz_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def points_per_primitive(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
+    def n_points(self) -> int:
+        return self.n_primitives * self.points_per_primitive
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """All module sizes of the FreeCloth model. Build with `ModelConfig.paper()`, `ModelConfig.tiny()` or
+    `model_config(name)`; `validate()` checks that the modules fit together."""
+
+    name: str = "paper"
+    local_encoder: LocalEncoderConfig = field(default_factory=LocalEncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    part_encoder: PartEncoderConfig = field(default_factory=PartEncoderConfig)
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    code_dim: int = 64
+    code_init_std: float = 0.01
+    residual_scale: float = 0.01
+
+    @classmethod
+    def paper(cls) -> ModelConfig:
+        """The official sizes (REFERENCE §1): N_g = 8 × 32 × 64 = 16,384 (skirts); use grid (64, 64) for dresses."""
+        return cls().validate()
+
+    @classmethod
+    def tiny(cls) -> ModelConfig:
+        """Small widths and point counts for CPU tests (a training step well under a second)."""
+        code_dim = 8
+        local = LocalEncoderConfig(
+            sa=(SALayerSpec(64, 0.25, 8, (16, 16, 32)), SALayerSpec(16, 0.5, 8, (32, 32, 64))),
+            fp_mlps=((64, 32), (32, 32)),
+        )
+        part = PartEncoderConfig(
+            sa=(SALayerSpec(32, 0.1, 8, (16, 16, 32)), SALayerSpec(8, 0.2, 8, (32, 32, 32))),
+            global_mlp=(16, 32, 32),
+            global_out=32,
+            se_reduction=4,
+        )
+        gen = GeneratorConfig(grid=(4, 8), style_dim=part.style_dim, bottleneck=64, mlp_hidden=64, se_reduction=4)
+        dec = DecoderConfig(pose_dim=local.out_dim, code_dim=code_dim, hidden=32)
+        return cls(
+            name="tiny", local_encoder=local, decoder=dec, part_encoder=part, generator=gen, code_dim=code_dim
+        ).validate()
+
+    def validate(self) -> ModelConfig:
+        """Raise `FreeclothError` naming the field when the modules do not fit together; return self."""
+        problems: list[str] = []
+        if self.decoder.pose_dim != self.local_encoder.out_dim:
+            problems.append(
+                f"decoder.pose_dim {self.decoder.pose_dim} != local_encoder out {self.local_encoder.out_dim}"
+            )
+        if self.decoder.code_dim != self.code_dim:
+            problems.append(f"decoder.code_dim {self.decoder.code_dim} != code_dim {self.code_dim}")
+        if self.generator.style_dim != self.part_encoder.style_dim:
+            problems.append(
+                f"generator.style_dim {self.generator.style_dim} != part_encoder style {self.part_encoder.style_dim}"
+            )
+        if self.generator.n_primitives % self.part_encoder.n_parts != 0:
+            problems.append(
+                f"generator.n_primitives {self.generator.n_primitives} not a multiple of n_parts "
+                f"{self.part_encoder.n_parts}"
+            )
+        if len(self.local_encoder.fp_mlps) != len(self.local_encoder.sa):
+            problems.append("local_encoder.fp_mlps: need one FP layer per SA layer")
+        for enc_name, specs in (("local_encoder", self.local_encoder.sa), ("part_encoder", self.part_encoder.sa)):
+            npoints = [s.npoint for s in specs]
+            if any(a < b for a, b in itertools.pairwise(npoints)) or min(npoints) < 1:
+                problems.append(f"{enc_name}.sa: npoint must be positive and non-increasing, got {npoints}")
+        if min(self.generator.grid) < 2:
+            problems.append(f"generator.grid: need at least 2 × 2, got {self.generator.grid}")
+        if problems:
+            raise FreeclothError(f"model config '{self.name}': " + "; ".join(problems))
+        return self
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        """A copy with top-level fields replaced (sub-configs: `dataclasses.replace` them first), validated."""
+        return dataclasses.replace(self, **changes).validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (tuples become lists); inverse of `from_dict`."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Rebuild from `to_dict()` output (e.g. a checkpoint); unknown keys raise `FreeclothError`."""
+
+        def build(kind: type, values: dict[str, Any], where: str) -> Any:
+            names = {f.name for f in dataclasses.fields(kind)}
+            unknown = sorted(set(values) - names)
+            if unknown:
+                raise FreeclothError(f"model config: {where}: unknown key(s) {unknown}")
+            kwargs: dict[str, Any] = {}
+            for key, value in values.items():
+                if key == "sa":
+                    kwargs[key] = tuple(build(SALayerSpec, dict(v), f"{where}.sa") for v in value)
+                elif isinstance(value, list | tuple):
+                    kwargs[key] = tuple(tuple(v) if isinstance(v, list | tuple) else v for v in value)
+                else:
+                    kwargs[key] = value
+            if kind is SALayerSpec and "mlp" in kwargs:
+                kwargs["mlp"] = tuple(kwargs["mlp"])
+            return kind(**kwargs)
+
+        subs = {
+            "local_encoder": LocalEncoderConfig,
+            "decoder": DecoderConfig,
+            "part_encoder": PartEncoderConfig,
+            "generator": GeneratorConfig,
+        }
+        top = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - top)
+        if unknown:
+            raise FreeclothError(f"model config: unknown key(s) {unknown}")
+        kwargs = {k: (build(subs[k], dict(v), k) if k in subs else v) for k, v in data.items()}
+        return cls(**kwargs).validate()
+
+
+PRESETS = {"paper": ModelConfig.paper, "tiny": ModelConfig.tiny}
+
+
+def model_config(name: str) -> ModelConfig:
+    """The named preset (`paper` or `tiny`); an unknown name raises `FreeclothError`."""
+    if name not in PRESETS:
+        raise FreeclothError(f"model config: unknown preset '{name}' (known: {', '.join(sorted(PRESETS))})")
+    return PRESETS[name]()
+
+
+def count_parameters(module: Any) -> int:
+    """Number of scalar parameters of a torch module (buffers excluded)."""
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_counts(cfg: ModelConfig, n_vertices: int = SMPLX_N_VERTICES) -> dict[str, int]:
+    """Parameter counts per module of `cfg`: local_encoder, decoder, part_encoder (its part PointNet++ and global
+    PointNet also listed as part_pointnet2 / global_pointnet), generator, total (the four modules) and garment_codes
+    (`n_vertices` local codes + one global code; not in total)."""
+    from model.net.decoder import PoseDecoder
+    from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder
+    from model.net.generator import FoldingGenerator
+
+    part = PartPoseEncoder(cfg.part_encoder)
+    counts = {
+        "local_encoder": count_parameters(PointNet2LocalEncoder(cfg.local_encoder)),
+        "decoder": count_parameters(PoseDecoder(cfg.decoder)),
+        "part_encoder": count_parameters(part),
+        "part_pointnet2": count_parameters(part.part_net),
+        "global_pointnet": count_parameters(part.global_net),
+        "generator": count_parameters(FoldingGenerator(cfg.generator)),
+    }
+    counts["total"] = sum(counts[k] for k in ("local_encoder", "decoder", "part_encoder", "generator"))
+    counts["garment_codes"] = n_vertices * cfg.code_dim + cfg.code_dim
+    return counts

@@ -1,0 +1,1 @@
+"""Training: the shard datasets, losses, the loop and its checkpoints."""

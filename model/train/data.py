@@ -1,0 +1,249 @@
+"""Training data from the ``shards`` artifact: random access by frame and an iterable mode, both memory-mapped.
+
+Each item is a dict of numpy arrays that are zero-copy views of Arrow buffers (read-only); ``collate`` stacks a batch
+into torch tensors, which is the only copy made. File handles are opened lazily per process, so the datasets are safe
+to pickle into DataLoader workers (``num_workers > 0``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
+
+from pipeline.engine.io import load_npz
+from pipeline.errors import ArtifactError
+from pipeline.readers import check_schema
+
+# Everything a shard holds; TRAIN_COLUMNS is what the model needs per frame (body-point transforms and positions are
+# barycentric blends of the vertex ones, computed on the training device instead of read).
+COLUMNS = {
+    "body": ("xyz", "normal", "transform", "gt_label"),
+    "verts": ("xyz", "transform"),
+    "scan": ("xyz", "normal", "label"),
+}
+TRAIN_COLUMNS = {"verts": ("xyz", "transform"), "scan": ("xyz", "normal")}
+# With per-frame bones (parametric bodies) the vertices are skinned on the training device (`skin_vertices`), so the
+# only per-point table read per step is the scan.
+TRAIN_COLUMNS_BONES = {"scan": ("xyz", "normal")}
+WIDTHS = {"xyz": (3,), "normal": (3,), "transform": (3, 4)}
+
+
+def _column_numpy(col: pa.ChunkedArray, name: str) -> np.ndarray:
+    """A column of one row group as numpy, zero-copy where the column has a single chunk."""
+    arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+    if name in WIDTHS:
+        flat = arr.flatten().to_numpy(zero_copy_only=True)
+        return flat.reshape(-1, *WIDTHS[name])
+    return arr.to_numpy(zero_copy_only=True)
+
+
+class ShardReader:
+    """Random access to the frames of one split of a ``shards`` artifact directory.
+
+    read(i) -> dict: frame (), pose (P,), body_xyz (N,3), body_normal (N,3), body_transform (N,3,4),
+    body_gt_label (N,), verts_xyz (V,3), verts_transform (V,3,4), scan_xyz (S,3), scan_normal (S,3), scan_label (S,).
+    """
+
+    def __init__(
+        self,
+        root: Path | str,
+        split: str = "train",
+        columns: Mapping[str, Sequence[str]] | None = None,
+        cache_mb: float = 0.0,
+    ) -> None:
+        """columns: table -> the columns to read (default: all of COLUMNS); reading fewer is proportionally faster.
+        cache_mb: keep up to this many MB of decoded frames per process (LRU), so later epochs skip the decode;
+        0 disables it. Nothing is loaded up front either way."""
+        self.root, self.split = Path(root), split
+        self.columns = {t: tuple(c) for t, c in (columns if columns is not None else COLUMNS).items()}
+        bad = [f"{t}.{c}" for t, cs in self.columns.items() for c in cs if t not in COLUMNS or c not in COLUMNS[t]]
+        if bad:
+            raise ValueError(f"unknown shard column(s): {', '.join(bad)}")
+        self.tables = tuple(self.columns)
+        fp = self.root / split / "frames.parquet"
+        check_schema(fp, "frames")
+        ft = pq.read_table(fp)
+        self.frame_ids = ft["frame"].to_numpy()
+        self.sequences = ft["sequence"].to_pylist()
+        self.poses = ft["pose"].combine_chunks().flatten().to_numpy().reshape(len(ft), -1)
+        # per-frame LBS bone transforms (parametric bodies only): tiny, so held in memory and served with every item
+        self.bones = (
+            ft["bones"].combine_chunks().flatten().to_numpy().reshape(len(ft), -1, 3, 4)
+            if "bones" in ft.column_names
+            else None
+        )
+        self.shard = ft["shard"].to_numpy().astype(np.int64)
+        self.row_group = ft["row_group"].to_numpy().astype(np.int64)
+        for k in np.unique(self.shard):
+            for t in self.tables:
+                meta = check_schema(self._path(t, int(k)), t)
+                n_rg = int((self.shard == k).sum())
+                if meta.num_row_groups != n_rg:
+                    raise ArtifactError(f"{self._path(t, int(k))}: {meta.num_row_groups} row groups, index says {n_rg}")
+        self._files: dict[tuple[str, int], pq.ParquetFile] = {}
+        self._pid = -1
+        self.cache_bytes = int(cache_mb * 1e6)
+        self._cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self._cached_bytes = 0
+
+    def _path(self, table: str, shard: int) -> Path:
+        return self.root / self.split / f"{table}-{shard:03d}.parquet"
+
+    def _file(self, table: str, shard: int) -> pq.ParquetFile:
+        if self._pid != os.getpid():  # fresh handles (and an empty frame cache) in each worker process
+            self._files, self._pid = {}, os.getpid()
+            self._cache, self._cached_bytes = OrderedDict(), 0
+        key = (table, shard)
+        if key not in self._files:
+            self._files[key] = pq.ParquetFile(self._path(table, shard), memory_map=True)
+        return self._files[key]
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def read(self, i: int) -> dict[str, Any]:
+        if self.cache_bytes and self._pid == os.getpid() and i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        out = self._read(i)
+        if self.cache_bytes:
+            self._cache[i] = out
+            self._cached_bytes += sum(v.nbytes for v in out.values() if isinstance(v, np.ndarray))
+            while self._cached_bytes > self.cache_bytes and len(self._cache) > 1:
+                _, old = self._cache.popitem(last=False)
+                self._cached_bytes -= sum(v.nbytes for v in old.values() if isinstance(v, np.ndarray))
+        return out
+
+    def _read(self, i: int) -> dict[str, Any]:
+        k, g = int(self.shard[i]), int(self.row_group[i])
+        out: dict[str, Any] = {"frame": int(self.frame_ids[i]), "pose": self.poses[i]}
+        if self.bones is not None:
+            out["bones"] = self.bones[i]
+        for t in self.tables:
+            path = self._path(t, k)
+            try:
+                tab = self._file(t, k).read_row_group(g, columns=list(self.columns[t]))
+            except (OSError, pa.ArrowInvalid) as e:
+                raise ArtifactError(f"{path}: unreadable row group {g} ({e})") from None
+            for c in self.columns[t]:
+                out[f"{t}_{c}"] = _column_numpy(tab[c], c)
+        return out
+
+    def __getstate__(self) -> dict[str, Any]:
+        st = self.__dict__.copy()
+        st["_files"], st["_pid"], st["_cache"], st["_cached_bytes"] = {}, -1, OrderedDict(), 0
+        return st
+
+
+class FrameDataset(Dataset):
+    """Map-style dataset over a split (random access by index)."""
+
+    def __init__(
+        self,
+        root: Path | str,
+        split: str = "train",
+        columns: Mapping[str, Sequence[str]] | None = None,
+        cache_mb: float = 0.0,
+    ) -> None:
+        self.reader = ShardReader(root, split, columns, cache_mb)
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.reader.read(i)
+
+
+class FrameStream(IterableDataset):
+    """Iterable mode: a seeded shuffle per epoch, split across DataLoader workers without overlap."""
+
+    def __init__(
+        self,
+        root: Path | str,
+        split: str = "train",
+        shuffle: bool = True,
+        seed: int = 0,
+        columns: Mapping[str, Sequence[str]] | None = None,
+        cache_mb: float = 0.0,
+    ) -> None:
+        self.reader = ShardReader(root, split, columns, cache_mb)
+        self.shuffle, self.seed, self.epoch = shuffle, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def order(self) -> np.ndarray:
+        n = len(self.reader)
+        if not self.shuffle:
+            return np.arange(n)
+        return np.random.default_rng((self.seed, self.epoch)).permutation(n)
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        order = self.order()
+        info = get_worker_info()
+        if info is not None:
+            order = order[info.id :: info.num_workers]
+        for i in order:
+            yield self.reader.read(int(i))
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    """Stack a batch: arrays -> (B, ...) tensors (float32 / int64 / uint8 kept), ints -> (B,) int64."""
+    out: dict[str, torch.Tensor] = {}
+    for k in items[0]:
+        v = items[0][k]
+        if isinstance(v, np.ndarray):
+            out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+        else:
+            out[k] = torch.tensor([it[k] for it in items])
+    return out
+
+
+def train_columns(root: Path | str, split: str = "train") -> dict[str, tuple[str, ...]]:
+    """The columns training reads: the scan only when the shards carry bones and skinning weights, else also the
+    per-vertex table."""
+    root = Path(root)
+    names = pq.read_schema(root / split / "frames.parquet").names
+    with np.load(root / "subject.npz") as z:
+        has_skin = "skin_indices" in z.files and "skin_weights" in z.files
+    return dict(TRAIN_COLUMNS_BONES if "bones" in names and has_skin else TRAIN_COLUMNS)
+
+
+def dense_skin_weights(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int) -> torch.Tensor:
+    """(V, K) bone indices + weights -> (V, J) dense float32 weights (duplicate indices add up)."""
+    idx = torch.from_numpy(np.asarray(skin_indices, np.int64))
+    w = torch.from_numpy(np.asarray(skin_weights, np.float32))
+    rows = torch.arange(len(idx))[:, None].expand_as(idx)
+    return torch.zeros(len(idx), n_bones).index_put_((rows, idx), w, accumulate=True)
+
+
+def skin_vertices(
+    bones: torch.Tensor, weights: torch.Tensor, canonical: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Linear blend skinning on any device: per-vertex transforms and posed vertices from bone transforms.
+
+    bones: (B, J, 3, 4); weights: (V, J) dense (`dense_skin_weights`; one matmul beats a (B, V, K, 3, 4) gather
+    ~10x on CPU); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4), T_i = sum_j w_ij bones_j,
+    x_i = T_i [c_i, 1].
+    """
+    b, j = bones.shape[:2]
+    t = (weights @ bones.reshape(b, j, 12)).reshape(b, -1, 3, 4)
+    xyz = (t[..., :3] @ canonical[None, :, :, None]).squeeze(-1) + t[..., 3]
+    return xyz, t
+
+
+def load_subject_constants(root: Path | str) -> dict[str, np.ndarray]:
+    """The per-subject arrays of the shards artifact (canonical body, body points, cut map, leg condition ids)."""
+    return load_npz(Path(root) / "subject.npz")

@@ -1,0 +1,478 @@
+"""The staged DAG engine and its content-addressed artifact cache.
+
+A stage declares a name, a version, its input stages, a params model and the files it writes. Its artifact lives at
+``<cache>/artifacts/<stage>/<key>/`` where ``key = sha256(name, version, canonical params JSON, input keys)``, so keys
+are known before anything runs: an unchanged DAG executes nothing, and changing one parameter changes the keys of that
+stage and everything downstream only.
+
+Atomicity: a stage writes into ``<cache>/tmp/<unique>/``; the engine hashes the files, writes ``manifest.json``, fsyncs
+and renames the directory into place. An artifact therefore exists whole or not at all — a stage that raises, Ctrl-C or
+kill -9 leaves only a temp directory, which the next run removes. A file lock per key (``fcntl.flock``) makes a second
+process wait for the first and then reuse its result.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import importlib
+import os
+import platform
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
+
+from pydantic import BaseModel
+
+from pipeline.engine.io import canonical_json, fsync_dir, read_json, sha256_file, write_json
+from pipeline.errors import ArtifactError, FreeclothError
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+MANIFEST = "manifest.json"
+ENGINE_VERSION = "2"  # bump when the bytes a stage writes change for the same inputs (e.g. npz level)
+
+
+# ----------------------------------------------------------------------------------------------------------- stages
+@dataclass(frozen=True)
+class Stage:
+    """A node of the DAG.
+
+    run: ``"module:function"`` (imported lazily so a fully cached run never imports torch) or a callable taking a
+        ``StageContext`` and returning a dict of stats for the manifest (e.g. ``{"rows": 64}``).
+    params_for: subject -> params model instance; only what this stage depends on goes into its key.
+    outputs: glob patterns of the files the stage must produce (checked after it runs).
+    """
+
+    name: str
+    version: str
+    inputs: tuple[str, ...]
+    params_for: Callable[[Any], BaseModel]
+    run: str | Callable[[StageContext], dict[str, Any] | None]
+    outputs: tuple[str, ...] = ()
+    description: str = ""
+
+    def resolve(self) -> Callable[[StageContext], dict[str, Any] | None]:
+        if callable(self.run):
+            return self.run
+        mod, _, fn = self.run.partition(":")
+        return getattr(importlib.import_module(mod), fn)
+
+
+def artifact_key(stage: Stage, params: BaseModel, input_keys: dict[str, str]) -> str:
+    """sha256 over (engine version, stage name, stage version, canonical params JSON, input keys)."""
+    payload = canonical_json(
+        {
+            "engine": ENGINE_VERSION,
+            "stage": stage.name,
+            "version": stage.version,
+            "params": params.model_dump(mode="json"),
+            "inputs": input_keys,
+        }
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()
+
+
+# -------------------------------------------------------------------------------------------------------- artifacts
+@dataclass(frozen=True)
+class Artifact:
+    """A finished, immutable stage output directory."""
+
+    stage: str
+    key: str
+    path: Path
+
+    def file(self, name: str) -> Path:
+        p = self.path / name
+        if not p.exists():
+            raise ArtifactError(f"{p}: missing from artifact {self.stage}/{self.key[:12]}")
+        return p
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        return read_json(self.path / MANIFEST)
+
+
+class Cache:
+    """On-disk cache: ``artifacts/<stage>/<key>/``, ``refs/<subject>/<stage>`` (latest key), ``locks/``, ``tmp/``."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root).expanduser()
+        for sub in ("artifacts", "refs", "locks", "tmp"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def path(self, stage: str, key: str) -> Path:
+        return self.root / "artifacts" / stage / key
+
+    def get(self, stage: str, key: str) -> Artifact | None:
+        p = self.path(stage, key)
+        return Artifact(stage, key, p) if (p / MANIFEST).is_file() else None
+
+    @contextlib.contextmanager
+    def lock(self, key: str) -> Iterator[None]:
+        """Exclusive per-key lock; released by the kernel if the process dies."""
+        with open(self.root / "locks" / f"{key}.lock", "a+") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    def set_ref(self, subject: str, stage: str, key: str) -> None:
+        write_json(self.root / "refs" / subject / f"{stage}.json", {"stage": stage, "key": key})
+
+    def ref(self, subject: str, stage: str) -> str | None:
+        p = self.root / "refs" / subject / f"{stage}.json"
+        return read_json(p)["key"] if p.is_file() else None
+
+    def refs(self) -> dict[str, dict[str, str]]:
+        """subject -> stage -> key of the latest run."""
+        out: dict[str, dict[str, str]] = {}
+        for p in sorted((self.root / "refs").glob("*/*.json")):
+            out.setdefault(p.parent.name, {})[p.stem] = read_json(p)["key"]
+        return out
+
+    def artifacts(self) -> list[Artifact]:
+        arts = []
+        for p in sorted((self.root / "artifacts").glob("*/*")):
+            if (p / MANIFEST).is_file():
+                arts.append(Artifact(p.parent.name, p.name, p))
+        return arts
+
+    def find(self, prefix: str) -> Artifact:
+        """An artifact by (unique) key prefix."""
+        hits = [a for a in self.artifacts() if a.key.startswith(prefix)]
+        if not hits:
+            raise FreeclothError(f"{self.root}: no artifact with key prefix '{prefix}'")
+        if len(hits) > 1:
+            raise FreeclothError(f"{self.root}: key prefix '{prefix}' is ambiguous ({len(hits)} artifacts)")
+        return hits[0]
+
+    def clean_tmp(self) -> int:
+        """Remove temp directories left by dead processes (kill -9, power loss). Returns how many."""
+        n = 0
+        for p in (self.root / "tmp").iterdir():
+            pid = p.name.split("-")[-2] if p.name.count("-") >= 2 else ""
+            if pid.isdigit() and _alive(int(pid)):
+                continue
+            shutil.rmtree(p, ignore_errors=True)
+            n += 1
+        return n
+
+    def new_tmp(self, stage: str) -> Path:
+        p = self.root / "tmp" / f"{stage}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        p.mkdir(parents=True)
+        return p
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+# --------------------------------------------------------------------------------------------------------- running
+class Reporter(Protocol):
+    """What the engine tells the outside world (the CLI shows it with rich)."""
+
+    def stage_start(self, stage: str, key: str, cached: bool) -> None: ...
+
+    def stage_total(self, stage: str, total: int) -> None: ...
+
+    def stage_advance(self, stage: str, n: int = 1) -> None: ...
+
+    def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None: ...
+
+
+class NullReporter:
+    def stage_start(self, stage: str, key: str, cached: bool) -> None:
+        pass
+
+    def stage_total(self, stage: str, total: int) -> None:
+        pass
+
+    def stage_advance(self, stage: str, n: int = 1) -> None:
+        pass
+
+    def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
+        pass
+
+
+@dataclass
+class StageContext:
+    """What a stage's run function receives."""
+
+    stage: Stage
+    subject: Any
+    params: BaseModel
+    inputs: dict[str, Artifact]
+    out_dir: Path
+    cache: Cache
+    reporter: Reporter = field(default_factory=NullReporter)
+    workers: int = 1
+
+    def track(self, items: Sequence[T]) -> Iterator[T]:
+        """Iterate while advancing the progress bar."""
+        self.reporter.stage_total(self.stage.name, len(items))
+        for it in items:
+            yield it
+            self.reporter.stage_advance(self.stage.name)
+
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        initializer: Callable[..., None] | None = None,
+        initargs: tuple[Any, ...] = (),
+    ) -> list[R]:
+        """Ordered map over items, fanned out to a process pool when workers > 1 (results identical either way)."""
+        self.reporter.stage_total(self.stage.name, len(items))
+        if self.workers <= 1 or len(items) <= 1:
+            if initializer is not None:
+                initializer(*initargs)
+            out = []
+            for it in items:
+                out.append(fn(it))
+                self.reporter.stage_advance(self.stage.name)
+            return out
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # fork keeps start-up cheap (no re-import of torch/anny per worker); workers are pure functions of their item.
+        ctx = mp.get_context("fork")
+        results: list[Any] = [None] * len(items)
+        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=initializer, initargs=initargs) as ex:
+            futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
+            from concurrent.futures import as_completed
+
+            for f in as_completed(futs):
+                results[futs[f]] = f.result()
+                self.reporter.stage_advance(self.stage.name)
+        return results
+
+
+@dataclass(frozen=True)
+class PlannedStage:
+    stage: Stage
+    params: BaseModel
+    key: str
+    input_keys: dict[str, str]
+
+
+@dataclass(frozen=True)
+class StageResult:
+    stage: str
+    key: str
+    status: str  # "cached" | "ran"
+    seconds: float
+    artifact: Artifact
+
+
+class Pipeline:
+    """A set of stages forming a DAG (inputs must name stages of the same pipeline)."""
+
+    def __init__(self, stages: Iterable[Stage]):
+        self.stages: dict[str, Stage] = {}
+        for s in stages:
+            missing = [i for i in s.inputs if i not in self.stages]
+            if missing:
+                raise ValueError(f"stage {s.name}: inputs {missing} must be declared before it")
+            self.stages[s.name] = s
+
+    def upstream(self, targets: Iterable[str]) -> list[str]:
+        """Stage names needed for `targets`, in topological (declaration) order."""
+        need: set[str] = set()
+
+        def visit(n: str) -> None:
+            if n not in self.stages:
+                raise FreeclothError(f"unknown stage '{n}' (stages: {', '.join(self.stages)})")
+            if n in need:
+                return
+            need.add(n)
+            for i in self.stages[n].inputs:
+                visit(i)
+
+        for t in targets:
+            visit(t)
+        return [n for n in self.stages if n in need]
+
+    def downstream(self, names: Iterable[str]) -> set[str]:
+        out = set(names)
+        for n, s in self.stages.items():  # declaration order is topological
+            if any(i in out for i in s.inputs):
+                out.add(n)
+        return out
+
+    def plan(self, subject: Any, targets: Iterable[str]) -> list[PlannedStage]:
+        keys: dict[str, str] = {}
+        plan = []
+        for name in self.upstream(targets):
+            st = self.stages[name]
+            params = st.params_for(subject)
+            ikeys = {i: keys[i] for i in st.inputs}
+            keys[name] = artifact_key(st, params, ikeys)
+            plan.append(PlannedStage(st, params, keys[name], ikeys))
+        return plan
+
+    def run(
+        self,
+        subject: Any,
+        cache: Cache,
+        targets: Iterable[str],
+        force: Iterable[str] = (),
+        reporter: Reporter | None = None,
+        workers: int = 1,
+    ) -> dict[str, StageResult]:
+        """Build what is missing for `targets`; `force` re-runs those stages and everything downstream of them."""
+        reporter = reporter or NullReporter()
+        force = set(force)
+        for f in force:
+            if f not in self.stages:
+                raise FreeclothError(f"--force: unknown stage '{f}' (stages: {', '.join(self.stages)})")
+        forced = self.downstream(force)
+        cache.clean_tmp()
+        results: dict[str, StageResult] = {}
+        for ps in self.plan(subject, targets):
+            inputs = {i: results[i].artifact for i in ps.stage.inputs}
+            results[ps.stage.name] = _run_one(ps, subject, cache, inputs, ps.stage.name in forced, reporter, workers)
+            cache.set_ref(subject.id, ps.stage.name, ps.key)
+        return results
+
+
+def _run_one(
+    ps: PlannedStage,
+    subject: Any,
+    cache: Cache,
+    inputs: dict[str, Artifact],
+    force: bool,
+    reporter: Reporter,
+    workers: int,
+) -> StageResult:
+    name, key = ps.stage.name, ps.key
+    art = cache.get(name, key)
+    if art is not None and not force:
+        reporter.stage_start(name, key, cached=True)
+        reporter.stage_done(name, key, "cached", 0.0)
+        return StageResult(name, key, "cached", 0.0, art)
+    with cache.lock(key):
+        art = cache.get(name, key)
+        if art is not None and not force:  # another process built it while we waited
+            reporter.stage_start(name, key, cached=True)
+            reporter.stage_done(name, key, "cached", 0.0)
+            return StageResult(name, key, "cached", 0.0, art)
+        reporter.stage_start(name, key, cached=False)
+        tmp = cache.new_tmp(name)
+        t0 = time.perf_counter()
+        try:
+            ctx = StageContext(ps.stage, subject, ps.params, inputs, tmp, cache, reporter, workers)
+            stats = ps.stage.resolve()(ctx) or {}
+            seconds = time.perf_counter() - t0
+            _check_outputs(ps.stage, tmp)
+            _write_manifest(ps, subject, inputs, tmp, stats, seconds)
+            final = cache.path(name, key)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if final.exists():  # forced re-run: swap the new directory in, then drop the old one
+                trash = cache.root / "tmp" / f"old-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+                os.rename(final, trash)
+                os.rename(tmp, final)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.rename(tmp, final)
+            fsync_dir(final.parent)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    reporter.stage_done(name, key, "ran", seconds)
+    return StageResult(name, key, "ran", seconds, Artifact(name, key, final))
+
+
+def _check_outputs(stage: Stage, out: Path) -> None:
+    for pattern in stage.outputs:
+        if not any(out.glob(pattern)):
+            raise RuntimeError(f"stage {stage.name} did not write its declared output '{pattern}'")
+
+
+def library_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in (
+        "freecloth",
+        "numpy",
+        "scipy",
+        "torch",
+        "trimesh",
+        "pyarrow",
+        "anny",
+        "onnxruntime",
+        "opencv-contrib-python-headless",
+    ):
+        with contextlib.suppress(PackageNotFoundError):
+            out[pkg] = version(pkg)
+    return out
+
+
+def file_entries(root: Path) -> dict[str, dict[str, Any]]:
+    """Relative path -> {size, sha256} for every file under root except the manifest."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != MANIFEST:
+            out[p.relative_to(root).as_posix()] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
+    return out
+
+
+def _write_manifest(
+    ps: PlannedStage,
+    subject: Any,
+    inputs: dict[str, Artifact],
+    out: Path,
+    stats: dict[str, Any],
+    seconds: float,
+) -> None:
+    for p in out.rglob("*"):  # make file contents durable before the directory becomes visible
+        if p.is_file():
+            with open(p, "rb") as f:
+                os.fsync(f.fileno())
+    manifest = {
+        "stage": ps.stage.name,
+        "version": ps.stage.version,
+        "key": ps.key,
+        "subject": getattr(subject, "id", None),
+        "params": ps.params.model_dump(mode="json"),
+        "inputs": {n: {"stage": a.stage, "key": a.key} for n, a in inputs.items()},
+        "files": file_entries(out),
+        "stats": stats,
+        "wall_seconds": round(seconds, 3),
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "libraries": library_versions(),
+    }
+    write_json(out / MANIFEST, manifest)
+    fsync_dir(out)
+
+
+def verify(artifact: Artifact) -> list[str]:
+    """Re-hash every file of the artifact; returns the problems found (empty = intact)."""
+    man = artifact.manifest
+    problems = []
+    recorded = man.get("files", {})
+    actual = {p.relative_to(artifact.path).as_posix() for p in artifact.path.rglob("*") if p.is_file()} - {MANIFEST}
+    for rel, entry in recorded.items():
+        p = artifact.path / rel
+        if not p.is_file():
+            problems.append(f"{p}: missing")
+        elif p.stat().st_size != entry["size"] or sha256_file(p) != entry["sha256"]:
+            problems.append(f"{p}: content changed (sha256 differs from manifest)")
+    for rel in sorted(actual - set(recorded)):
+        problems.append(f"{artifact.path / rel}: not in manifest")
+    return problems

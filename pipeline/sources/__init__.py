@@ -1,0 +1,1 @@
+"""Data sources of the `frames` stage: `demo` (anny + procedural garments), `resynth` (user files), `synthetic`."""

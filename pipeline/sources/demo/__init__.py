@@ -1,0 +1,1 @@
+"""The embedded demo source: anny poses (walk cycle, random), procedural loose garments, GT scans."""

@@ -1,0 +1,1 @@
+"""The ReSynth source: real loaders for POP/FreeCloth files (``assets``, ``frames``, ``cutmap``)."""

@@ -1,0 +1,55 @@
+"""The ``body`` stage: canonical body, UV body points and part labels of the subject's body model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.engine.cache import Artifact, StageContext
+from pipeline.engine.io import save_npz
+
+# ------------------------------------------------------------------------------------------------------------ body
+
+
+def body_model_for(ctx_or_params: Any, cache_root: Path) -> Any:
+    from pipeline.body.model import load_body_model
+
+    b = ctx_or_params.body
+    return load_body_model(b.model, b.phenotype.model_dump(), cache_dir=cache_root, model_path=b.model_path)
+
+
+def run_body(ctx: StageContext) -> dict[str, Any]:
+    from pipeline.body.arrays import build_body_arrays
+    from pipeline.body.parts import parts_png
+
+    p = ctx.params
+    if p.source == "resynth":
+        from pipeline.sources.resynth.assets import resynth_body_arrays
+
+        arrays = resynth_body_arrays(
+            p.resynth.root, p.resynth.subject, p.resynth.uv_assets, p.body.model_path, resolution=p.body.uv_resolution
+        )
+    else:
+        arrays = build_body_arrays(body_model_for(p, ctx.cache.root), resolution=p.body.uv_resolution)
+    save_npz(ctx.out_dir / "body.npz", **arrays)
+    parts_png(
+        ctx.out_dir / "parts.png",
+        arrays["canonical_vertices"],
+        arrays["faces"],
+        arrays["corner_uvs"],
+        arrays["vertex_parts"],
+    )
+    return {
+        "vertices": len(arrays["canonical_vertices"]),
+        "faces": len(arrays["faces"]),
+        "body_points": len(arrays["bp_face"]),
+        "faces_with_points": len(np.unique(arrays["bp_face"])),
+    }
+
+
+def load_body(art: Artifact) -> dict[str, np.ndarray]:
+    from pipeline.body.arrays import load_body_arrays
+
+    return load_body_arrays(art.file("body.npz"))

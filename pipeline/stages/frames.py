@@ -1,0 +1,143 @@
+"""The ``frames`` stage: posed bodies, LBS transforms and GT scans per frame, from the subject's source
+(``pipeline.sources.demo`` or ``pipeline.sources.resynth``); the layout of the frames artifact."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.engine.cache import Artifact, StageContext
+from pipeline.engine.io import load_npz, read_json, save_npz, save_png, write_json
+
+# ---------------------------------------------------------------------------------------------------------- frames
+
+
+def frame_path(art_path: Path, frame_id: int) -> Path:
+    return art_path / "frames" / f"{frame_id:04d}.npz"
+
+
+def frames_index(art: Artifact) -> dict[str, Any]:
+    """index.json: {"frames": [{id, sequence, split, canonical_distance}], "canonical_frame": id, ...}."""
+    return read_json(art.file("index.json"))
+
+
+def load_frame(art: Artifact, frame_id: int) -> dict[str, np.ndarray]:
+    return load_npz(frame_path(art.path, frame_id))
+
+
+# One model per process: the parent builds it before the pool forks, so workers inherit it instead of rebuilding.
+_WORKER: dict[str, Any] = {}
+
+
+def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, dict[str, np.ndarray]]:
+    from pipeline.sources.demo.scan import build_frame
+
+    fid, pose, seed = job
+    w = _WORKER
+    return fid, build_frame(w["model"], w["body"], pose, w["garment"], w["n_scan"], seed)
+
+
+def run_frames(ctx: StageContext) -> dict[str, Any]:
+    from pipeline.sources.demo.garments import GarmentSpec
+    from pipeline.sources.demo.poses import canonical_distance, sequence_poses
+    from pipeline.stages.body import body_model_for, load_body
+
+    p = ctx.params
+    if p.source != "demo":
+        return _run_frames_resynth(ctx)
+    body = load_body(ctx.inputs["body"])
+    model = body_model_for(ctx.subject, ctx.cache.root)
+    garment = GarmentSpec.model_validate(p.garment)
+    records, jobs = [], []
+    fid = 0
+    for seq in p.frames.sequences:
+        poses = sequence_poses(model, seq, garment)
+        for k, pose in enumerate(poses):
+            records.append(
+                {
+                    "id": fid,
+                    "sequence": seq.name,
+                    "index": k,
+                    "split": seq.split,
+                    "canonical_distance": round(canonical_distance(pose), 6),
+                }
+            )
+            # per-frame seed from (subject seed, frame id): independent of worker scheduling
+            jobs.append((fid, pose, int(np.random.SeedSequence([p.frames.seed, fid]).generate_state(1)[0])))
+            fid += 1
+    _WORKER.update(model=model, body=body, garment=garment, n_scan=p.frames.scan_points)
+    (ctx.out_dir / "frames").mkdir()
+    clearances = {}
+    sheet_frames = {}
+    sheet_ids = set(np.linspace(0, len(jobs) - 1, min(8, len(jobs))).round().astype(int).tolist())
+    try:
+        for fid_, arrays in ctx.map(_frame_job, jobs):
+            save_npz(frame_path(ctx.out_dir, fid_), **arrays)
+            clearances[fid_] = float(arrays["clearance"][0])
+            if fid_ in sheet_ids:
+                sheet_frames[fid_] = {k: arrays[k] for k in ("scan_vertices", "scan_faces", "scan_face_label")}
+    finally:
+        _WORKER.clear()
+    train = [r for r in records if r["split"] == "train"] or records
+    canonical = min(train, key=lambda r: (r["canonical_distance"], r["id"]))["id"]
+    for r in records:
+        r["clearance"] = round(clearances[r["id"]], 6)
+    write_json(ctx.out_dir / "index.json", {"frames": records, "canonical_frame": canonical, "source": "demo"})
+    from pipeline.sources.demo.scan import frames_contact_sheet
+
+    save_png(ctx.out_dir / "contact.png", frames_contact_sheet([sheet_frames[i] for i in sorted(sheet_frames)]))
+    return {
+        "frames": len(records),
+        "splits": {s: sum(r["split"] == s for r in records) for s in ("train", "test")},
+        "canonical_frame": canonical,
+        "min_clearance_m": round(min(clearances.values()), 6),
+    }
+
+
+def _resynth_job(rec: dict[str, Any]) -> tuple[int, dict[str, np.ndarray]]:
+    from pipeline.sources.resynth.frames import load_resynth_frame, resynth_frame_arrays
+
+    w = _WORKER
+    body = w["body"]
+    fr = load_resynth_frame(Path(w["root"]) / rec["file"], n_vertices=len(body["canonical_vertices"]))
+    arrays = resynth_frame_arrays(
+        fr,
+        body["canonical_vertices"],
+        body["vertex_parts"],
+        len(body["bp_face"]),
+        bp_gt_label=w["gt"],
+        with_mesh=rec["id"] == w["canonical"],  # only the cut-map frame needs a (Poisson) scan mesh
+    )
+    return rec["id"], arrays
+
+
+def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
+    """ReSynth frames: every npz of <root>/<subject>/{train,test}; the split is the folder's."""
+    from pipeline.sources.resynth.cutmap import load_cut_map
+    from pipeline.sources.resynth.frames import resynth_index
+    from pipeline.stages.body import load_body
+
+    spec = ctx.params.resynth
+    body = load_body(ctx.inputs["body"])
+    index = resynth_index(spec.root, spec.subject, n_vertices=len(body["canonical_vertices"]))
+    gt = load_cut_map(spec.cut_map, spec.subject, len(body["bp_face"])) if spec.cut_map else None
+    _WORKER.update(body=body, root=str(spec.root), gt=gt, canonical=index["canonical_frame"])
+    (ctx.out_dir / "frames").mkdir()
+    try:
+        for fid, arrays in ctx.map(_resynth_job, index["frames"]):
+            save_npz(frame_path(ctx.out_dir, fid), **arrays)
+    finally:
+        _WORKER.clear()
+    write_json(ctx.out_dir / "index.json", {**index, "source": "resynth"})
+    from pipeline.sources.demo.scan import frames_contact_sheet
+
+    c = index["canonical_frame"]
+    save_png(ctx.out_dir / "contact.png", frames_contact_sheet([load_npz(frame_path(ctx.out_dir, c))]))
+    recs = index["frames"]
+    return {
+        "frames": len(recs),
+        "splits": {s: sum(r["split"] == s for r in recs) for s in ("train", "test")},
+        "canonical_frame": c,
+    }
