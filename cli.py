@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -98,15 +100,35 @@ class RichReporter:
         self.progress.update(t, completed=total, status=status if status == "cached" else f"done {key[:10]}")
 
 
-def _run_dag(subject_id: str, targets: list[str], force: list[str] | None = None, workers: int = 2) -> dict[str, Any]:
+def _run_dag(
+    subject_id: str, targets: list[str], force: list[str] | None = None, workers: int = 2, executor: Any = None
+) -> dict[str, Any]:
     from pipeline.dag import PIPELINE
     from pipeline.subject import find_subject
 
     subject = find_subject(subject_id)
     cache = _cache()
-    with RichReporter() as rep:
-        results = PIPELINE.run(subject, cache, targets, force=force or [], reporter=rep, workers=workers)
-    return {"subject": subject, "results": results, "cache": cache}
+    try:
+        with RichReporter() as rep:
+            res = PIPELINE.run(
+                subject, cache, targets, force=force or [], reporter=rep, workers=workers, executor=executor
+            )
+    finally:
+        if executor is not None:
+            executor.close()
+    return {"subject": subject, "results": res, "cache": cache}
+
+
+EXECUTOR_HELP = "local (this machine: a process pool of --workers) | ray (Ray tasks; see --ray-address)."
+RAY_ADDRESS_HELP = (
+    "Ray cluster to use (env RAY_ADDRESS; e.g. auto, ray://head:10001); default: a local Ray of --workers CPUs."
+)
+
+
+def _executor(name: str, workers: int, ray_address: str | None) -> Any:
+    from pipeline.engine.executors import make_executor
+
+    return make_executor(name, workers, ray_address)
 
 
 def _print_results(results: dict[str, Any]) -> None:
@@ -114,6 +136,8 @@ def _print_results(results: dict[str, Any]) -> None:
     ran = [n for n, r in results.items() if r.status == "ran"]
     for n, r in results.items():
         con.print(f"  {n:<8} {r.status:<6} {r.key[:12]}  {r.seconds:7.2f} s")
+        for note in r.artifact.manifest.get("stats", {}).get("notes", []):  # choices a stage made (ReSynth)
+            con.print(f"           {note}", markup=False, highlight=False)
     if not ran:
         con.print("nothing to do: every stage was cached")
 
@@ -124,10 +148,36 @@ def preprocess_subject(
     until: Annotated[str, typer.Option(help="Last stage to build.")] = "shards",
     force: Annotated[list[str] | None, typer.Option("--force", help="Re-run this stage and its downstream.")] = None,
     workers: Annotated[int, typer.Option(help="Processes for per-frame work.")] = 2,
+    executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
+    ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP, envvar="RAY_ADDRESS")] = None,
 ) -> None:
     """Build every missing artifact of SUBJECT up to --until (default: the training shards)."""
-    out = _run_dag(subject, [until], force, workers)
+    ex = _executor(executor, workers, ray_address if executor == "ray" else None)
+    out = _run_dag(subject, [until], force, workers, ex)
     _print_results(out["results"])
+
+
+@preprocess_app.command("all")
+def preprocess_all(
+    pattern: Annotated[
+        str | None, typer.Argument(help="Only ids matching this glob (demo-*), or manifest files (dir/*.yaml).")
+    ] = None,
+    until: Annotated[str, typer.Option(help="Last stage to build.")] = "shards",
+    force: Annotated[list[str] | None, typer.Option("--force", help="Re-run this stage and its downstream.")] = None,
+    workers: Annotated[int, typer.Option(help="Processes for per-frame work (local Ray: its CPUs).")] = 2,
+    executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
+    ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP, envvar="RAY_ADDRESS")] = None,
+) -> None:
+    """Build every subject's missing artifacts (all manifests, or PATTERN); a failing subject is reported in one
+    line and the others finish (exit 1 if any failed)."""
+    from commands.preprocess import preprocess_all_command
+
+    ex = _executor(executor, workers, ray_address if executor == "ray" else None)
+    code = preprocess_all_command(
+        pattern, until, force or [], ex, _cache(), RichReporter, _console(), _console(stderr=True)
+    )
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command()
@@ -148,8 +198,26 @@ def cutmap(
 
 
 @app.command()
-def subjects(json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False) -> None:
-    """List the subject manifests: id, source, garment, frames, split sizes."""
+def subjects(
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+    check: Annotated[
+        str | None,
+        typer.Option(
+            "--check",
+            metavar="ID",
+            help="Check subject ID's files before any work: every file found, shapes, counts, and the choices the "
+            "pipeline will make (cut map source, canonical body, normals, part rule). Exit 1 on any problem.",
+        ),
+    ] = None,
+) -> None:
+    """List the subject manifests: id, source, garment, frames, split sizes (or --check one subject's files)."""
+    if check is not None:
+        from commands.subjects import check_command
+
+        code = check_command(check, json_out, _console())
+        if code:
+            raise typer.Exit(code)
+        return
     from pipeline.subject import all_subjects, manifests_dir
 
     rows = []
@@ -200,9 +268,49 @@ def inspect(
 
 
 @app.command()
+def status(
+    target: Annotated[str | None, typer.Argument(help="SUBJECT (id or manifest path), or all (default).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Per subject and stage: cached, stale (with what changed, old -> new) or missing. Exit 1 unless all cached."""
+    from commands.status import status_command
+
+    code = status_command(_cache(), target, json_out, _console())
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command()
+def gc(
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only print what would be removed.")] = False,
+    keep: Annotated[list[str] | None, typer.Option("--keep", help="Keep every artifact of this subject.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Remove artifacts no manifest's current plan and no training run reaches, and stale temp folders."""
+    from commands.gc import gc_command
+
+    gc_command(_cache(), dry_run, keep or [], json_out, _console())
+
+
+@app.command()
+def export(
+    subject: Annotated[str, typer.Argument(help="Subject id or manifest path.")],
+    out: Annotated[Path, typer.Argument(help="Folder to write (must not exist or be empty).")],
+    force: Annotated[bool, typer.Option("--force", help="Replace an earlier export in OUT.")] = False,
+) -> None:
+    """Write SUBJECT's dataset (shards, subject.npz, cut map, manifest, dataset card, checksums) to OUT."""
+    from commands.export import export_command
+
+    progress = _console(stderr=True) if STATE.verbosity >= 0 else None
+    export_command(subject, out, force, _cache(), _run_dag, _console(), progress)
+
+
+@app.command()
 def train(
     subject: Annotated[str, typer.Argument(help="Subject id or manifest path.")],
-    preset: Annotated[str, typer.Option(help="tiny | paper")] = "tiny",
+    preset: Annotated[
+        str, typer.Option(help="official | paper | ours | tiny (python -m model.train.presets)")
+    ] = "tiny",
     config: Annotated[Path | None, typer.Option(help="YAML/JSON file overriding config fields.")] = None,
     epochs: Annotated[int | None, typer.Option(help="Override the number of epochs.")] = None,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
@@ -213,10 +321,16 @@ def train(
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Build the model, print parameter counts, exit.")] = False,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    amp: Annotated[
+        bool | None, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (default: the preset's, off).")
+    ] = None,
 ) -> None:
-    """Train FreeCloth on SUBJECT's shards (preprocessing whatever is missing first)."""
+    """Train FreeCloth on SUBJECT's shards (preprocessing whatever is missing first). Several processes / GPUs:
+    torchrun --standalone --nproc-per-node N -m cli train SUBJECT ... (DDP; see model/train/distributed.py)."""
     from commands.train import train_command
 
+    if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 shows progress and results
+        STATE.verbosity = -1
     train_command(
         subject=subject,
         preset=preset,
@@ -228,6 +342,7 @@ def train(
         run_dir=run_dir,
         dry_run=dry_run,
         seed=seed,
+        amp=amp,
         cache=_cache(),
         run_dag=_run_dag,
         console=_console(),
@@ -241,11 +356,101 @@ def eval_(
     compare: Annotated[Path | None, typer.Option(help="A second run to print side by side.")] = None,
     mesh: Annotated[bool, typer.Option("--mesh", help="Also export screened-Poisson meshes.")] = False,
     frames: Annotated[int | None, typer.Option(help="Evaluate only the first N frames.")] = None,
+    protocol: Annotated[
+        str, typer.Option(help="official | paper | both (= official,paper): CD/NML forms and renders")
+    ] = "both",
+    resolution: Annotated[
+        int | None, typer.Option(help="Render size in px for every protocol (default: official 1024, paper 512).")
+    ] = None,
+    splat: Annotated[
+        str | None, typer.Option(help="Point radius in px or 'auto' (default: official 2.5, paper auto).")
+    ] = None,
+    splat_shape: Annotated[
+        str | None, typer.Option(help="disk | square (default: official square, paper disk).")
+    ] = None,
 ) -> None:
-    """Score a trained run on a split: normal-map MSE, FID, CD, NML; renders and PLY exports."""
+    """Score a trained run on a split: normal-map MSE, FID, CD, NML under the official and paper protocols."""
     from commands.eval import eval_command
 
-    eval_command(run=run, split=split, compare=compare, mesh=mesh, frames=frames, cache=_cache(), console=_console())
+    eval_command(
+        run=run,
+        split=split,
+        compare=compare,
+        mesh=mesh,
+        frames=frames,
+        cache=_cache(),
+        console=_console(),
+        protocols=protocol,
+        resolution=resolution,
+        splat=splat,
+        splat_shape=splat_shape,
+    )
+
+
+@app.command()
+def view(
+    target: Annotated[str, typer.Argument(help="A training run directory, a shards artifact, or a subject.")],
+    split: Annotated[str | None, typer.Option(help="train | test (default: test when the shards have it).")] = None,
+    frame: Annotated[int, typer.Option(help="Index of the first frame shown (in the split).")] = 0,
+    port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (taken: the next free one; 0: any).")] = 8080,
+    export: Annotated[
+        Path | None, typer.Option(help="Write one self-contained FILE.html (plays offline, no server) and exit.")
+    ] = None,
+    frames: Annotated[int | None, typer.Option(help="--export: only N frames from --frame on.")] = None,
+    layout: Annotated[str, typer.Option(help="side-by-side | overlay")] = "side-by-side",
+    colors: Annotated[str, typer.Option(help="labels | normals")] = "labels",
+    layers: Annotated[
+        str | None, typer.Option(help="Layers shown first, comma-separated: scan,body,prediction.")
+    ] = None,
+) -> None:
+    """Orbit frames in the browser: GT scan, body points by cut-map label, a run's prediction by branch (viser)."""
+    from commands.view import view_command
+
+    view_command(
+        target=target,
+        split=split,
+        frame=frame,
+        port=port,
+        export=export,
+        frames=frames,
+        layout=layout,
+        colors=colors,
+        layers=[x.strip() for x in layers.split(",")] if layers else None,
+        cache=_cache(),
+        run_dag=_run_dag,
+        console=_console(),
+    )
+
+
+# Errors of the machine rather than of freecloth: one line too (a full disk, a read-only or foreign cache folder).
+ENVIRONMENT_ERRNOS = frozenset(
+    {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG, errno.EMFILE}
+)
+
+
+def error_line(exc: BaseException) -> str:
+    """The one line printed for a user error. An error raised in a DataLoader worker arrives re-wrapped by torch as
+    'Caught X in DataLoader worker process N. Original Traceback ...': its own message is the traceback's last line."""
+    text = str(exc)
+    if "\nOriginal Traceback" in text:
+        name = f"{type(exc).__module__}.{type(exc).__qualname__}: "
+        last = [ln for ln in text.splitlines() if ln.startswith((name, type(exc).__qualname__ + ": "))]
+        if last:
+            text = last[-1].split(": ", 1)[1]
+    return " ".join(text.split())
+
+
+def environment_error(exc: OSError) -> str | None:
+    """'<file>: <reason>' for an OSError caused by the machine (ENVIRONMENT_ERRNOS; pyarrow's carry the errno in the
+    message only), else None (a bug: the traceback stays)."""
+    code = exc.errno
+    if code is None:
+        m = re.search(r"\[errno (\d+)\]", str(exc), re.IGNORECASE)
+        code = int(m.group(1)) if m else None
+    if code not in ENVIRONMENT_ERRNOS:
+        return None
+    where = exc.filename or "freecloth"
+    return f"{where}: {os.strerror(code)}"
 
 
 def main() -> None:
@@ -258,7 +463,13 @@ def main() -> None:
     except FreeclothError as e:
         if STATE.debug:
             raise
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {error_line(e)}", file=sys.stderr)
+        sys.exit(1)
+    except OSError as e:
+        line = environment_error(e)
+        if line is None or STATE.debug:
+            raise
+        print(f"error: {line}", file=sys.stderr)
         sys.exit(1)
     finally:
         if STATE.verbosity > 0:

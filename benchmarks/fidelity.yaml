@@ -1,24 +1,31 @@
 # The fidelity experiment (benchmarks/fidelity.py): hybrid FreeCloth vs its deform-only ablation (the paper's Ours*),
-# trained with the same budget on the demo subjects, on CPU in a few minutes per run.
+# the same config and the same number of steps, 3 seeds each, on the demo subjects; sized for ~30 min on 2 cores.
 #
-# `train` holds model.train.TrainConfig overrides of the `tiny` preset, applied to both variants (deform_only is set by
-# the script). `subjects` adds per-subject overrides: the paper's generated-point counts, N_g = 8 primitives x 32 x 64 =
-# 16,384 for skirts and 8 x 64 x 64 = 32,768 for long dresses (REFERENCE §1); the deform-only variant has no generator,
-# so these only size the hybrid one. `eval` holds model.evaluate.evaluate_run options.
+# `train` holds model.train.config.TrainConfig overrides of the `tiny` preset (tiny widths, the `ours` options),
+# `subjects` per-subject overrides, `variants` each variant's overrides (the first is the baseline of the comparison),
+# `steps` the training steps per run (the run stops there: a time box), `eval` model.eval.protocol.evaluate_run options
+# (both protocols; `frames` the first N test frames). N_g follows the garment (generated_points: garment): 8 x 64 x 64 =
+# 32,768 for the long dress, 8 x 32 x 64 = 16,384 for the skirt (REFERENCE §1); deform-only has no generator.
 preset: tiny
 train:
-  epochs: 5
+  epochs: 100
   batch_size: 2
   device: cpu
-  seed: 0
   checkpoint_every: 0
   log_every: 5
-  loss: {normal_start_epoch: 2}
+  generated_points: garment
+  loss: {normal_start_epoch: 1}
+steps: 40
+seeds: [0, 1, 2]
 subjects:
-  demo-skirt: {model: {generator: {grid: [32, 64]}}}
-  demo-longdress: {model: {generator: {grid: [64, 64]}}}
+  demo-longdress: {}
+  demo-skirt: {}
+variants:
+  hybrid: {}
+  deform-only: {deform_only: true}
 eval:
   split: test
+  frames: 4
   views: [front, back, left, right]
-  resolution: 512
-  pictures: 2
+  pictures: 1
+  gt_mesh: false

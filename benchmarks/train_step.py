@@ -1,82 +1,50 @@
-"""Training-step and inference benchmark of the FreeCloth model (printed, never asserted).
+"""Training-step benchmark: what `freecloth train` does per step, timed by calling the training loop's own functions
+(printed, never asserted).
 
-Synthetic frames of anny sizes: the real anny topology (13,348 vertices), its 256² UV body points (40,898), a cut
-map "head/hands/feet unclothed, upper legs generated, the rest deformed", 2,048 condition points per leg part, a few
-leg-swing poses and 40,000 GT scan points sampled on the posed body. For each preset and batch size it times one
-full training step — forward, losses (Chamfer, normal, residual, code, collision via BodySDF), backward, gradient
-clip, Adam — and inference frames/s (`predict` at batch 1, with and without FPS to N points).
+For each preset it builds a run exactly as `freecloth train` does (`model.train.loop._setup` on a demo subject's
+``shards`` artifact: real anny sizes, the preset's model and N_g, the train split's DataLoader with the loop's batch
+sampler) and runs `model.train.loop._train_step` on successive batches: skinning from bones on the device
+(`skin_vertices`), host<->device copies, the BodySDF refit (`set_vertices`) on the posed body, forward, losses (with the
+collision term's SDF query), backward, gradient clip and the Adam step. Data (shard read + collate, `num_workers` 0 as
+the default config) is timed separately.
 
-A training step at batch 1 needs BatchNorm over a batch of one in the part encoder's global PointNet head; for that
-row the head's BatchNorm runs in eval mode (running statistics). The paper trains at batch 8.
+First the real step is timed as it is (no instrumentation): first step (BodySDF build included), then the median of
+`--steps` steps. Then `--steps` more steps with the functions `_train_step` calls wrapped by timers (forward and losses
+also broken into their main pieces, indented), for the breakdown; "other" = step time minus the timed parts: the
+host<->device copies, flips / condition-set draws, zero_grad and bookkeeping.
 
-Run: .venv/bin/python benchmarks/train_step.py [--presets tiny paper] [--batches 1 8] [--steps 3] [--paper-b8-steps 1]
-     [--device cpu|cuda] [--no-fps]
+The default batch is 2, not the official config's 8: on a 2-core CPU one official step at batch 8 takes minutes and
+far more memory (`--batch 0` runs each preset's own batch; the peak resident memory is printed). Wall times on a
+shared machine depend on its load (printed); the CPU seconds of a step depend much less on it.
+
+Run: .venv/bin/python benchmarks/train_step.py [--subject demo-skirt] [--presets official tiny] [--batch 2]
+     [--steps 2] [--device cpu|cuda] [--threads N]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import resource
+import tempfile
 import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
 
-from model.net.config import ModelConfig
-from model.net.freecloth import FreeCloth, SubjectConstants
-from model.train.loop import LossConfig, compute_losses
-from pipeline.body.anny import AnnyBody, default_cache_dir
-from pipeline.body.geometry import sample_surface, vertex_normals
-from pipeline.body.parts import UNCLOTHED_PARTS, Part, point_parts
-from pipeline.body.points import interpolate, point_normals, rasterize_uv
+from model.train import loop
+from model.train.config import TrainConfig
+from model.train.data import collate
+from model.train.schedule import EpochBatchSampler, epoch_batches, epoch_order
 from pipeline.body.sdf import BodySDF
-from pipeline.stages.shards import leg_condition_ids
-
-SCAN_POINTS = 40_000
-LEG_SAMPLES = 2048
-N_EVAL = 47_911
-
-
-def anny_subject() -> tuple[AnnyBody, dict[str, np.ndarray]]:
-    body = AnnyBody(cache_dir=default_cache_dir())
-    canonical = np.asarray(body.canonical_vertices, np.float32)
-    faces = np.asarray(body.faces, np.int32)
-    bp = rasterize_uv(body.corner_uvs, 256)
-    parts = point_parts(body.vertex_parts, faces, bp.face, bp.bary)
-    cut = np.ones(len(bp), np.uint8)
-    cut[np.isin(parts, [int(p) for p in UNCLOTHED_PARTS])] = 0
-    cut[np.isin(parts, [Part.UPPERLEG_L, Part.UPPERLEG_R])] = 2
-    arrays = {
-        "canonical_vertices": canonical,
-        "faces": faces,
-        "vertex_normals": vertex_normals(canonical, faces),
-        "bp_face": bp.face,
-        "bp_bary": bp.bary,
-        "bp_canonical": interpolate(canonical, faces, bp).astype(np.float32),
-        "bp_normal": point_normals(canonical, faces, bp),
-        "bp_part": parts,
-        "cutmap": cut,
-        "leg_ids": leg_condition_ids(parts, LEG_SAMPLES, seed=0),
-    }
-    return body, arrays
-
-
-def frames(body: AnnyBody, n: int) -> dict[str, torch.Tensor]:
-    poses = np.stack(
-        [
-            body.pose_vector({"upperleg01.L": (-0.4 * np.sin(p), 0, 0), "upperleg01.R": (0.4 * np.sin(p), 0, 0)})
-            for p in np.linspace(0, 2 * np.pi, n, endpoint=False)
-        ]
-    )
-    verts, transforms = body.pose_batch(poses)
-    rng = np.random.default_rng(0)
-    scans = [sample_surface(v, body.faces, SCAN_POINTS, rng, smooth_normals=True) for v in verts]
-    return {
-        "verts_xyz": torch.from_numpy(verts),
-        "verts_transform": torch.from_numpy(np.ascontiguousarray(transforms[:, :, :3])),
-        "scan_xyz": torch.from_numpy(np.stack([s.points for s in scans])),
-        "scan_normal": torch.from_numpy(np.stack([s.normals for s in scans])),
-    }
+from pipeline.dag import PIPELINE
+from pipeline.engine.cache import Cache
+from pipeline.subject import find_subject
 
 
 def sync(device: torch.device) -> None:
@@ -84,97 +52,192 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def train_steps(model: FreeCloth, batch: dict[str, torch.Tensor], steps: int, device: torch.device) -> list[float]:
-    """Seconds of each full training step on `batch`."""
-    model.train()
-    b = batch["verts_xyz"].shape[0]
-    if b == 1 and model.part_encoder is not None:
-        model.part_encoder.global_net.head[1].eval()  # BatchNorm over a batch of one (see the module docstring)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-    loss_cfg = LossConfig()
-    weights = loss_cfg.weights()
-    sdf = BodySDF(batch["verts_xyz"].cpu().numpy(), model.faces.cpu().numpy())
-    flip = torch.zeros(b, dtype=torch.bool, device=device)
-    flip[::2] = True
-    times = []
-    for _ in range(steps):
-        sync(device)
+class Timers:
+    """Seconds per named part, accumulated by wrapped callables (synchronised on CUDA so each part owns its time)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.seconds: dict[str, float] = {}
+
+    def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            sync(self.device)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                sync(self.device)
+                self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+        return timed
+
+
+# (name, indented under the previous top-level part?) in print order
+PARTS = (
+    ("skinning (skin_vertices)", False),
+    ("SDF refit (BodySDF.set_vertices)", False),
+    ("forward", False),
+    ("local encoder (PointNet++)", True),
+    ("pose decoder", True),
+    ("generator condition", True),
+    ("part encoder + folding generator", True),
+    ("losses (compute_losses)", False),
+    ("collision SDF query (BodySDF)", True),
+    ("backward", False),
+    ("gradient clip", False),
+    ("optimizer step (Adam)", False),
+)
+
+
+@contextmanager
+def instrumented(run: Any, timers: Timers) -> Iterator[None]:
+    """Wrap the functions `_train_step` calls (module attributes, class methods, instance methods) by timers."""
+    model = run.model
+    patches: list[tuple[Any, str, Callable[..., Any]]] = [
+        (loop, "skin_vertices", loop.skin_vertices),
+        (BodySDF, "set_vertices", BodySDF.set_vertices),
+        (BodySDF, "forward", BodySDF.forward),
+        (loop, "compute_losses", loop.compute_losses),
+        (torch.Tensor, "backward", torch.Tensor.backward),
+        (torch.nn.utils, "clip_grad_norm_", torch.nn.utils.clip_grad_norm_),
+    ]
+    names = dict(
+        zip(
+            [id(p[2]) for p in patches],
+            [
+                "skinning (skin_vertices)",
+                "SDF refit (BodySDF.set_vertices)",
+                "collision SDF query (BodySDF)",
+                "losses (compute_losses)",
+                "backward",
+                "gradient clip",
+            ],
+            strict=True,
+        )
+    )
+    instance = [
+        (model, "forward", "forward"),
+        (model.local_encoder, "forward", "local encoder (PointNet++)"),
+        (model.decoder, "forward", "pose decoder"),
+        (run.optimizer, "step", "optimizer step (Adam)"),
+    ]
+    if model.generator is not None:
+        instance += [
+            (model, "condition", "generator condition"),
+            (model, "generate", "part encoder + folding generator"),
+        ]
+    with ExitStack() as stack:
+        for owner, attr, fn in patches:
+            setattr(owner, attr, timers.wrap(names[id(fn)], fn))
+            stack.callback(setattr, owner, attr, fn)
+        for obj, attr, name in instance:
+            own = obj.__dict__.get(attr)  # an instance attribute already there, else the class's method
+            setattr(obj, attr, timers.wrap(name, getattr(obj, attr)))
+            stack.callback(setattr, obj, attr, own) if own is not None else stack.callback(delattr, obj, attr)
+        yield
+
+
+def batches(run: Any) -> Iterator[dict[str, torch.Tensor]]:
+    """The loop's DataLoader (its sampler and collate, `num_workers` of the config), epoch after epoch."""
+    cfg = run.cfg
+    sampler = EpochBatchSampler()
+    dl = DataLoader(
+        run.dataset,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=cfg.num_workers,
+        persistent_workers=cfg.num_workers > 0,
+        pin_memory=run.device.type == "cuda",
+    )
+    epoch = 0
+    while True:
+        sampler.set(epoch_batches(epoch_order(run.n_frames, cfg.seed, epoch), cfg.batch_size, run.min_batch))
+        yield from dl
+        epoch += 1
+
+
+def timed_steps(
+    run: Any, data: Iterator[dict[str, Any]], n: int, step0: int
+) -> tuple[list[float], list[float], list[float]]:
+    """(data seconds, step seconds, step CPU seconds of this process) of `n` calls of the loop's `_train_step`."""
+    t_data, t_step, c_step = [], [], []
+    for i in range(n):
         t0 = time.perf_counter()
-        out = model(batch["verts_xyz"], batch["verts_transform"], flip)
-        terms = compute_losses(model, out, batch["scan_xyz"], batch["scan_normal"], loss_cfg, sdf)
-        loss = weights.total({k: v for k, v in terms.items() if k not in ("m2s", "s2m")}, 0)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1)
-        opt.step()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return times
+        batch = next(data)
+        t1, c1 = time.perf_counter(), time.process_time()
+        loop._train_step(run, batch, step0 + i, 0)
+        sync(run.device)
+        t_data.append(t1 - t0)
+        t_step.append(time.perf_counter() - t1)
+        c_step.append(time.process_time() - c1)
+    return t_data, t_step, c_step
 
 
-def inference_fps(model: FreeCloth, batch: dict[str, torch.Tensor], n_points: int | None, reps: int) -> float:
-    one = {k: v[:1] for k, v in batch.items()}
-    model.predict(one["verts_xyz"], one["verts_transform"], n_points)  # warm-up
-    sync(one["verts_xyz"].device)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        model.predict(one["verts_xyz"], one["verts_transform"], n_points)
-    sync(one["verts_xyz"].device)
-    return reps / (time.perf_counter() - t0)
+def bench_preset(preset: str, shards: Path, subject: str, args: argparse.Namespace) -> None:
+    over: dict[str, Any] = {"device": args.device, "checkpoint_every": 0, "num_workers": args.workers}
+    if args.batch:
+        over["batch_size"] = args.batch
+    cfg = TrainConfig.from_preset(preset).with_overrides(over, "benchmark")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run, _ = loop._setup(cfg, shards, Path(tmp) / "run", False, subject)
+        t_setup = time.perf_counter() - t0
+        run.model.train()
+        counts, branches = run.model.parameter_counts(), run.model.branch_counts()
+        b = cfg.batch_size
+        print(
+            f"\n{preset}: batch {b}, {counts['networks'] / 1e6:.2f} M network parameters, output points {branches}, "
+            f"amp {run.use_amp}, skinning on the device: {run.skin is not None}; set-up {t_setup:.1f} s"
+        )
+        data = batches(run)
+        _, s0, _ = timed_steps(run, data, 1, 0)
+        t_data, t_step, c_step = timed_steps(run, data, args.steps, 1)
+        step, data_s = float(np.median(t_step)), float(np.median(t_data))
+        print(
+            f"  real step: first {s0[0]:.2f} s (builds BodySDF); then median {step:.3f} s wall (min {min(t_step):.3f}),"
+            f" {float(np.median(c_step)):.3f} s CPU (all threads) over {args.steps}; data (read + collate) median "
+            f"{data_s * 1e3:.1f} ms -> {b / (step + data_s):.2f} frames/s"
+        )
+        timers = Timers(run.device)
+        with instrumented(run, timers):
+            _, t_wrapped, _ = timed_steps(run, data, args.steps, 1 + args.steps)
+        per = {k: v / args.steps for k, v in timers.seconds.items()}
+        wall = float(np.mean(t_wrapped))
+        top = sum(per.get(name, 0.0) for name, nested in PARTS if not nested)
+        print(f"  breakdown, mean of {args.steps} instrumented steps ({wall:.3f} s each):")
+        for name, nested in PARTS:
+            if name in per:
+                pad = "      " if nested else "    "
+                print(f"{pad}{name:34s} {per[name] * 1e3:9.1f} ms  {100 * per[name] / wall:5.1f} %")
+        other = wall - top
+        print(f"    {'other (copies, draws, zero_grad, ...)':34s} {other * 1e3:9.1f} ms  {100 * other / wall:5.1f} %")
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux
+        print(f"  peak resident memory of this process so far: {peak:.1f} GB")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", nargs="+", default=["tiny", "paper"])
-    ap.add_argument("--batches", nargs="+", type=int, default=[1, 8])
-    ap.add_argument("--steps", type=int, default=3, help="timed steps per row (after one warm-up step)")
-    ap.add_argument("--paper-b8-steps", type=int, default=1, help="timed steps for paper at batch >= 8 on CPU")
+    ap.add_argument("--subject", default="demo-skirt")
+    ap.add_argument("--presets", nargs="+", default=["official", "tiny"])
+    ap.add_argument("--batch", type=int, default=2, help="batch size; 0: the preset's (official: 8, see above)")
+    ap.add_argument("--steps", type=int, default=2, help="steps timed plain, then as many instrumented")
+    ap.add_argument("--workers", type=int, default=0, help="DataLoader workers (the default config's: 0)")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--no-fps", action="store_true", help="skip the FPS inference row")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--cache-dir", default=os.environ.get("FREECLOTH_CACHE", "~/.cache/freecloth"))
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
     torch.manual_seed(0)
-    t0 = time.perf_counter()
-    body, arrays = anny_subject()
-    consts = SubjectConstants.from_arrays(arrays, "anny synthetic")
-    data = {k: v.to(device) for k, v in frames(body, max(args.batches)).items()}
+    res = PIPELINE.run(find_subject(args.subject), Cache(Path(args.cache_dir).expanduser()), ["shards"], workers=2)
+    shards = res["shards"].artifact.path
+    load = os.getloadavg()
     print(
-        f"anny sizes: V={consts.n_vertices}, N={consts.n_points} body points {consts.counts()}, "
-        f"{SCAN_POINTS} scan points, {LEG_SAMPLES} per leg part; torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads, device {device}; set-up {time.perf_counter() - t0:.1f} s"
+        f"subject {args.subject}, shards {shards}; torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"device {args.device}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores"
     )
-    rows: list[dict[str, Any]] = []
     for preset in args.presets:
-        cfg = ModelConfig.paper() if preset == "paper" else ModelConfig.tiny()
-        t0 = time.perf_counter()
-        model = FreeCloth(cfg, consts).to(device)
-        build = time.perf_counter() - t0
-        counts = model.parameter_counts()
-        print(
-            f"\n{preset}: {counts['networks'] / 1e6:.3f} M network + {counts['garment_codes'] / 1e6:.3f} M code "
-            f"parameters, {model.n_output_points} output points, model build (topology) {build:.2f} s"
-        )
-        for b in args.batches:
-            batch = {k: v[:b] for k, v in data.items()}
-            timed = args.paper_b8_steps if (preset == "paper" and b >= 8 and device.type == "cpu") else args.steps
-            times = train_steps(model, batch, 1 + timed, device)
-            rest = times[1:] if timed else times
-            step, best = float(np.median(rest)), float(np.min(rest))
-            print(
-                f"  train step  batch {b}: median {step:8.3f} s, min {best:8.3f} s  ({b / step:6.2f} frames/s; "
-                f"first step {times[0]:.3f} s)"
-            )
-            rows.append({"preset": preset, "batch": b, "step_s": step})
-        model.eval()
-        fps_plain = inference_fps(model, data, None, reps=3 if preset == "paper" else 5)
-        print(f"  inference   batch 1: {fps_plain:8.2f} frames/s (merged {model.n_output_points} points, no FPS)")
-        if not args.no_fps:
-            n = min(N_EVAL, model.n_output_points)
-            fps_fps = inference_fps(model, data, n, reps=1)
-            print(f"  inference   batch 1: {fps_fps:8.2f} frames/s (with FPS to {n} points)")
+        bench_preset(preset, shards, args.subject, args)
 
 
 if __name__ == "__main__":

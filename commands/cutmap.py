@@ -2,35 +2,19 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import FreeclothError
-from pipeline.subject import SegmentParams, Subject, find_subject
+from pipeline.subject import Subject, find_subject, resolve_segment
 
 LABEL_NAMES = ("unclothed", "deformed", "generated")
 
 
 def with_segmenter(subject: Subject, segmenter: str | None, encoder: Path | None, decoder: Path | None) -> Subject:
-    """The subject with CLI/env overrides of its segment parameters (flags beat env vars beat the manifest)."""
-    seg = subject.stages.segment
-    enc = encoder or _env_path("FREECLOTH_SAM_ENCODER") or seg.sam_encoder
-    dec = decoder or _env_path("FREECLOTH_SAM_DECODER") or seg.sam_decoder
-    for flag, p in (("--sam-encoder", enc), ("--sam-decoder", dec)):
-        if p is not None and not Path(p).is_file():
-            raise FreeclothError(f"{p}: file not found ({flag})")
-    if segmenter not in (None, "geometric", "sam"):
-        raise FreeclothError(f"--segmenter: '{segmenter}' is not one of geometric, sam")
-    new = SegmentParams(backend=segmenter or seg.backend, sam_encoder=enc, sam_decoder=dec)
-    stages = subject.stages.model_copy(update={"segment": new})
-    return subject.model_copy(update={"stages": stages})
-
-
-def _env_path(name: str) -> Path | None:
-    v = os.environ.get(name)
-    return Path(v) if v else None
+    """The subject with its segment settings resolved (manifest < env vars < flags; `resolve_segment`), exactly as
+    `preprocess` and `train` resolve them, so `cutmap` plans the segment key the shards were built from."""
+    return resolve_segment(subject, segmenter, encoder, decoder)
 
 
 def cutmap_command(

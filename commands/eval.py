@@ -1,5 +1,8 @@
-"""`freecloth eval RUN [--split test] [--compare RUN2] [--mesh] [--frames N]`: score a trained run, print the Markdown
-table (and, with `--compare`, both runs side by side with their differences), write ``<RUN>/eval-<split>/``.
+"""`freecloth eval RUN [--split test] [--compare RUN2] [--mesh] [--frames N] [--protocol official,paper]
+[--resolution PX] [--splat auto|PX] [--splat-shape disk|square]`: score a trained run under the official and / or
+the paper protocol (`model.eval.protocols`, both by default, side by side in one table), print the Markdown table
+(and, with `--compare`, both runs side by side with their differences), write ``<RUN>/eval-<split>/``. The render
+options override every requested protocol's own settings (official: 1024², 5 px squares; paper: 512², auto disks).
 
 Errors (missing run directory or checkpoint, unknown split, shards gone) are one-line `FreeclothError`s; a missing FID
 weights file only skips FID, with one line in the report saying so ("FID skipped: …").
@@ -10,8 +13,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from model.eval.protocol import SPLITS, compare_markdown, evaluate_run, metrics_markdown
-from model.train.loop import CHECKPOINT
+from model.eval.plan import SPLITS
+from model.eval.protocol import evaluate_run
+from model.eval.protocols import parse_protocols
+from model.eval.report import compare_markdown, metrics_markdown
+from model.train.checkpoints import CHECKPOINT
 from pipeline.engine.io import atomic_write_text
 from pipeline.errors import FreeclothError
 
@@ -44,6 +50,10 @@ def eval_command(
         raise FreeclothError(f"--split: unknown split '{split}' (known: {', '.join(SPLITS)})")
     if frames is not None and frames < 1:
         raise FreeclothError(f"--frames: must be >= 1, got {frames}")
+    if "protocols" in options:
+        parse_protocols(options["protocols"])  # a bad name fails before any work
+    for proto in parse_protocols(options.get("protocols", "both")):
+        proto.with_render(options.get("resolution"), options.get("splat"), options.get("splat_shape"))
     runs = [Path(run)] + ([Path(compare)] if compare is not None else [])
     for r in runs:  # fail on either run before spending minutes on the first
         if not r.exists():

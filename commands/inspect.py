@@ -7,7 +7,8 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.engine.cache import Artifact, Cache, verify
-from pipeline.errors import FreeclothError
+from pipeline.engine.manifest import orphans
+from pipeline.errors import ArtifactError, FreeclothError
 
 
 def resolve_targets(cache: Cache, target: str | None) -> list[Artifact]:
@@ -42,7 +43,10 @@ def _size(n: int) -> str:
 
 
 def summary(a: Artifact) -> dict[str, Any]:
-    m = a.manifest
+    try:
+        m = a.manifest
+    except ArtifactError as e:  # listed, not fatal: `inspect --verify` reports it
+        m = {"files": {}, "subject": f"[unreadable manifest: {e}]"}
     files = m.get("files", {})
     return {
         "subject": m.get("subject"),
@@ -64,13 +68,15 @@ def details(a: Artifact) -> dict[str, Any]:
     for p in sorted(a.path.rglob("*.parquet")):
         try:
             meta = pq.read_metadata(p)
+            schema = str(meta.schema.to_arrow_schema()).split("\n-- schema metadata")[0]
         except Exception as e:
-            out["parquet"][p.relative_to(a.path).as_posix()] = {"error": f"{p}: unreadable Parquet ({e})"}
+            err = " ".join(str(e).split())
+            out["parquet"][p.relative_to(a.path).as_posix()] = {"error": f"{p}: unreadable Parquet ({err})"}
             continue
         out["parquet"][p.relative_to(a.path).as_posix()] = {
             "rows": meta.num_rows,
             "row_groups": meta.num_row_groups,
-            "schema": str(pq.read_schema(p)).split("\n-- schema metadata")[0],
+            "schema": schema,
         }
     for p in sorted(a.path.rglob("*.png")):
         out["images"][p.relative_to(a.path).as_posix()] = _png_size(p)
@@ -85,19 +91,50 @@ def _png_size(p: Path) -> list[int]:
     return [int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")]
 
 
-def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out: bool, viz: bool, console: Any) -> int:
+def cache_problems(cache: Cache) -> list[str]:
+    """What the whole cache holds besides intact artifacts: orphaned artifact folders (no manifest.json), stray
+    files, unreadable refs and refs to artifacts that are gone."""
+    out = [
+        f"{p}: orphaned artifact folder (no manifest.json)" if p.is_dir() else f"{p}: stray file"
+        for p in orphans(cache.root)
+    ]
+    for p in sorted((cache.root / "refs").glob("*/*.json")):
+        try:
+            key = cache.ref(p.parent.name, p.stem)
+        except ArtifactError as e:
+            out.append(str(e))
+            continue
+        if key is not None and cache.get(p.stem, key) is None:
+            out.append(f"{p}: refers to {p.stem}/{key[:12]}, which is not in the cache")
+    return out
+
+
+def verify_command(cache: Cache, target: str | None, json_out: bool, console: Any) -> int:
+    """Re-hash every file and check every manifest of the target (all: also orphans and dangling refs)."""
     arts = resolve_targets(cache, target)
+    problems = {a.key: verify(a) for a in arts}
+    bad = {k: v for k, v in problems.items() if v}
+    extra = cache_problems(cache) if target is None else []
+    if json_out:
+        print(json.dumps({"checked": len(arts), "problems": bad, "cache": extra}, indent=2))
+    else:
+        for line in [line for v in bad.values() for line in v]:
+            console.print(f"[red]changed[/red] {line}", highlight=False)
+        for line in extra:
+            console.print(f"[red]problem[/red] {line}", highlight=False)
+        verdict = (
+            "all intact"
+            if not (bad or extra)
+            else f"{len(bad)} changed" + (f", {len(extra)} other problem(s)" if extra else "")
+        )
+        console.print(f"verified {len(arts)} artifact(s): {verdict}")
+    return 1 if bad or extra else 0
+
+
+def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out: bool, viz: bool, console: Any) -> int:
     if do_verify:
-        problems = {a.key: verify(a) for a in arts}
-        bad = {k: v for k, v in problems.items() if v}
-        if json_out:
-            print(json.dumps({"checked": len(arts), "problems": bad}, indent=2))
-        else:
-            for v in bad.values():
-                for line in v:
-                    console.print(f"[red]changed[/red] {line}")
-            console.print(f"verified {len(arts)} artifact(s): {'all intact' if not bad else f'{len(bad)} changed'}")
-        return 1 if bad else 0
+        return verify_command(cache, target, json_out, console)
+    arts = resolve_targets(cache, target)
     if viz:
         from commands.previews import preview_png
 
@@ -121,6 +158,11 @@ def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out:
         console.print(t)
         return 0
     infos = [{**summary(a), **details(a)} for a in arts]
+    from pipeline.engine.lifecycle import index, lineage
+
+    idx = index(cache)
+    for info in infos:
+        info["lineage"] = lineage(cache, info["key"], idx)
     if json_out:
         print(json.dumps(infos if len(infos) > 1 else infos[0], indent=2))
         return 0
@@ -142,9 +184,38 @@ def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out:
                 console.print(f"[red]{pq_info['error']}[/red]")
                 continue
             console.print(f"parquet {rel}: {pq_info['rows']} rows in {pq_info['row_groups']} row groups")
-        if info["parquet"]:
-            first = next(v for v in info["parquet"].values() if "schema" in v)
+        first = next((v for v in info["parquet"].values() if "schema" in v), None)
+        if first is not None:  # none when every Parquet file is unreadable (each error is printed above)
             console.print("schema:\n" + first["schema"])
         for rel, wh in info["images"].items():
             console.print(f"image {rel}: {wh[0]}x{wh[1]}" if wh else f"image {rel}: not a PNG")
+        print_lineage(info["lineage"], console)
     return 0
+
+
+def print_lineage(lin: dict[str, Any], console: Any) -> None:
+    """Two trees: what the artifact was built from, what was built from it (a node seen before is not expanded)."""
+    from rich.tree import Tree
+
+    seen: set[str] = set()
+
+    def add(tree: Any, node: dict[str, Any], children: str) -> None:
+        if "run" in node:
+            tree.add(f"run {node['run']} ({node['path']})")
+            return
+        label = f"{node['stage']} {node['key'][:12]}" + (f" ({node['subject']})" if node.get("subject") else "")
+        if not node.get("present", True):
+            label += " [red]not in the cache[/red]"
+        if node["key"] in seen and node.get(children):
+            tree.add(label + " …")
+            return
+        seen.add(node["key"])
+        sub = tree.add(label)
+        for child in node.get(children, []):
+            add(sub, child, children)
+
+    for title, nodes, children in (("built from", lin["built_from"], "inputs"), ("used by", lin["used_by"], "used_by")):
+        tree = Tree(title if nodes else f"{title}: -")
+        for n in nodes:
+            add(tree, n, children)
+        console.print(tree)

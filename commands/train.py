@@ -1,8 +1,10 @@
 """`freecloth train SUBJECT`: preprocess what is missing, build the model, report parameters (`--dry-run`), train.
 
-Config precedence: the preset (`--preset tiny|paper`) < the `--config FILE` overrides (YAML/JSON mapping of
-`model.train.loop.TrainConfig` fields, nested for `loss` and `model`) < the flags (`--epochs`; `--seed` and `--device`
-when they differ from their defaults or the file does not set them; `--ablation deform-only`). With `--resume` and no
+Config precedence: the preset (`--preset official|paper|ours|tiny`, `model.train.config`; `python -m
+model.train.presets` prints how they differ) < the `--config FILE` overrides (YAML/JSON mapping of
+`model.train.config.TrainConfig` fields, nested for `loss` and `model`) < the flags (`--epochs`; `--seed` and `--device`
+when they differ from their defaults or the file does not set them; `--amp` / `--no-amp` when given; `--ablation
+deform-only`). With `--resume` and no
 `--config`, the run's stored config is used (the flags may still change `epochs` and `device`).
 """
 
@@ -13,15 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from model.net.config import SMPLX_N_VERTICES, ModelConfig, parameter_counts
-from model.train.loop import (
-    ABLATIONS,
-    CHECKPOINT,
-    TrainConfig,
-    TrainResult,
-    load_checkpoint,
-    load_config_file,
-    resolve_device,
-)
+from model.train.checkpoints import CHECKPOINT, load_checkpoint
+from model.train.config import ABLATIONS, PRESET_NAMES, TrainConfig, load_config_file, resolve_device
+from model.train.loop import TrainResult
 from pipeline.errors import FreeclothError
 
 SMPLX_N_POINTS = 47911  # SMPL-X body points of the 256² UV map (REFERENCE §1)
@@ -39,10 +35,11 @@ def make_config(
     ablation: str | None = None,
     seed: int = 0,
     base: TrainConfig | None = None,
+    amp: bool | None = None,
 ) -> TrainConfig:
     """The run's `TrainConfig` (see the module docstring for the precedence); errors are `FreeclothError`s."""
-    if preset not in ("paper", "tiny"):
-        raise FreeclothError(f"--preset: unknown preset '{preset}' (known: paper, tiny)")
+    if preset not in PRESET_NAMES:
+        raise FreeclothError(f"--preset: unknown preset '{preset}' (known: {', '.join(PRESET_NAMES)})")
     if ablation is not None and ablation not in ABLATIONS:
         raise FreeclothError(f"--ablation: unknown ablation '{ablation}' (known: {', '.join(ABLATIONS)})")
     cfg = base if base is not None else TrainConfig.from_preset(preset)
@@ -62,6 +59,8 @@ def make_config(
         flags["device"] = device
     if ablation == "deform-only":
         flags["deform_only"] = True
+    if amp is not None:
+        flags["amp"] = amp
     return cfg.with_overrides(flags, source="command line") if flags else cfg
 
 
@@ -76,17 +75,18 @@ def _module_counts(counts: dict[str, int], deform_only: bool) -> dict[str, int]:
 
 
 def parameter_report(cfg: TrainConfig, model: Any, n_points: int) -> dict[str, dict[str, int]]:
-    """Parameter counts per module: the built model (the chosen preset at the subject's sizes) and the paper
-    config at SMPL-X and at anny sizes (same ablation). Keys: column name → module → count."""
-    paper = ModelConfig.paper()
+    """Parameter counts per module: the built model (the chosen preset at the subject's sizes) and the official
+    sizes (whose count is the paper's efficiency table's) at SMPL-X and at anny sizes (same ablation). Keys: column
+    name → module → count."""
+    paper = ModelConfig.official()
     smplx = _module_counts(parameter_counts(paper, SMPLX_N_VERTICES), cfg.deform_only)
     anny = _module_counts(parameter_counts(paper, ANNY_N_VERTICES), cfg.deform_only)
     own = model.parameter_counts()
     own = {k: own[k] for k in (*MODULES, "networks", "garment_codes", "total")}
     return {
         f"{cfg.run_name} @ subject (V={model.n_vertices}, N={n_points})": own,
-        f"paper @ SMPL-X (V={SMPLX_N_VERTICES}, N={SMPLX_N_POINTS})": smplx,
-        f"paper @ anny (V={ANNY_N_VERTICES}, N={ANNY_N_POINTS})": anny,
+        f"official @ SMPL-X (V={SMPLX_N_VERTICES}, N={SMPLX_N_POINTS})": smplx,
+        f"official @ anny (V={ANNY_N_VERTICES}, N={ANNY_N_POINTS})": anny,
     }
 
 
@@ -107,7 +107,7 @@ def print_parameter_report(report: dict[str, dict[str, int]], model: Any, consol
         dev = smplx[name] / PAPER_PARAMETERS - 1.0
         ok = "within" if abs(dev) <= 0.10 else "OUTSIDE"
         console.print(
-            f"paper @ SMPL-X {name}: {smplx[name] / 1e6:.2f} M, {dev:+.1%} vs the paper's 10.83 M ({ok} ±10 %)"
+            f"official @ SMPL-X {name}: {smplx[name] / 1e6:.2f} M, {dev:+.1%} vs the paper's 10.83 M ({ok} ±10 %)"
         )
     counts = model.branch_counts()
     console.print(
@@ -128,16 +128,48 @@ def train_command(
     run_dir: Path | None = None,
     dry_run: bool = False,
     seed: int = 0,
+    amp: bool | None = None,
     cache: Any = None,
     run_dag: Callable[..., dict[str, Any]] | None = None,
     console: Any | None = None,
 ) -> TrainResult | dict[str, dict[str, int]]:
-    """The `freecloth train` command. Returns the `TrainResult`, or the parameter report with `dry_run`."""
-    cfg = make_config(preset, config, epochs, device, ablation, seed)
+    """The `freecloth train` command. Returns the `TrainResult`, or the parameter report with `dry_run`.
+
+    Under torchrun (`model.train.distributed`) every process runs it: the first to take an artifact's lock builds it
+    and the others wait and reuse it (the cache's per-key locks); rank 0 alone writes the run's files and output."""
+    from model.train import distributed
+
+    cfg = make_config(preset, config, epochs, device, ablation, seed, amp=amp)
     resolve_device(cfg.device)  # fail before any preprocessing
     if run_dag is None:
         raise FreeclothError("train: no preprocessing runner given")
-    dag = run_dag(subject, ["shards"])
+    world = distributed.init_from_env(cfg.device)
+    try:
+        dag = run_dag(subject, ["shards"])
+        return _train(cfg, dag, subject, preset, config, epochs, device, resume, ablation, run_dir, dry_run, seed, amp,
+                      cache, console if world.main else None)  # fmt: skip
+    finally:
+        if world.size > 1:
+            distributed.shutdown()
+
+
+def _train(
+    cfg: TrainConfig,
+    dag: dict[str, Any],
+    subject: str,
+    preset: str,
+    config: Path | None,
+    epochs: int | None,
+    device: str,
+    resume: bool,
+    ablation: str | None,
+    run_dir: Path | None,
+    dry_run: bool,
+    seed: int,
+    amp: bool | None,
+    cache: Any,
+    console: Any | None,
+) -> TrainResult | dict[str, dict[str, int]]:
     shards_dir = Path(dag["results"]["shards"].artifact.path)
     subject_id = str(getattr(dag.get("subject"), "id", subject))
     if run_dir is None:
@@ -151,8 +183,9 @@ def train_command(
             raise FreeclothError(f"{run_dir}: nothing to resume (no {CHECKPOINT}); train without --resume first")
         if config is None:  # continue with the stored config; flags may change epochs/device
             stored = TrainConfig.model_validate(load_checkpoint(ckpt_path)["config"])
-            cfg = make_config(preset, None, epochs, device, ablation, seed, base=stored)
-    from model.train.loop import build_model, train
+            cfg = make_config(preset, None, epochs, device, ablation, seed, base=stored, amp=amp)
+    from model.train.checkpoints import build_model
+    from model.train.loop import train
 
     if dry_run:
         model = build_model(cfg, shards_dir, "cpu")

@@ -11,7 +11,7 @@ import hashlib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, field_serializer
 
 from pipeline.engine.cache import Pipeline, Stage
 from pipeline.subject import BodySpec, FramesSpec, RenderParams, ResynthSpec, ShardParams, Subject
@@ -36,28 +36,54 @@ class FramesStageParams(_P):
     files_fingerprint: str | None = None  # ReSynth frame files: names, sizes and mtimes
 
 
+# Version of the ReSynth readers (pipeline.sources.resynth): bump when they change what body / frames / cutmap write
+# for ReSynth subjects. It enters only the ReSynth stages' params (the subclasses below), never the demo keys.
+RESYNTH_READER = "2"
+
+
+class ResynthBodyStageParams(BodyStageParams):
+    reader: str = RESYNTH_READER
+
+
+class ResynthFramesStageParams(FramesStageParams):
+    reader: str = RESYNTH_READER
+
+
 class SegmentStageParams(_P):
     backend: Literal["geometric", "sam"]
     geometric: dict[str, Any]
     sam: dict[str, Any] | None = None
     sam_encoder_sha256: str | None = None
     sam_decoder_sha256: str | None = None
-    sam_encoder: str | None = None
+    sam_encoder: str | None = None  # where the stage reads the files: not part of the key (their sha256 is)
     sam_decoder: str | None = None
+
+    @field_serializer("sam_encoder", "sam_decoder")
+    def _location_is_not_content(self, _path: str | None) -> None:
+        """Dumps (the key, the manifest) hold the files' content hashes only: the same ONNX files elsewhere give the
+        same key. Always null, so the geometric backend's dump (and key) is what it was when paths were hashed."""
+        return None
 
 
 _SHA_CACHE: dict[tuple[str, int, int], str] = {}
 
 
 def _file_sha(p: Path) -> str:
-    st = p.stat()
-    k = (str(p.resolve()), st.st_size, st.st_mtime_ns)
-    if k not in _SHA_CACHE:
-        h = hashlib.sha256()
-        with open(p, "rb") as f:
-            while b := f.read(1 << 22):
-                h.update(b)
-        _SHA_CACHE[k] = h.hexdigest()
+    """sha256 of a user-supplied input file (cached per path, size and mtime); a missing or unreadable file is a
+    one-line FreeclothError naming it (plan time, before any work)."""
+    try:
+        st = p.stat()
+        k = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+        if k not in _SHA_CACHE:
+            h = hashlib.sha256()
+            with open(p, "rb") as f:
+                while b := f.read(1 << 22):
+                    h.update(b)
+            _SHA_CACHE[k] = h.hexdigest()
+    except OSError as e:
+        from pipeline.errors import FreeclothError
+
+        raise FreeclothError(f"{p}: {(e.strerror or 'unreadable').lower()}") from None
     return _SHA_CACHE[k]
 
 
@@ -87,28 +113,39 @@ def segment_params(s: Subject) -> SegmentStageParams:
 
 
 def _body_params(s: Subject) -> BodyStageParams:
-    files: dict[str, str] = {}
-    if s.source == "resynth" and s.resynth is not None:
-        for p in sorted(Path(s.resynth.uv_assets).glob("*.npy")):
-            files[f"uv_assets/{p.name}"] = _file_sha(p)
-        if s.body.model_path is not None:
-            mp = Path(s.body.model_path)
-            for p in sorted(mp.rglob("*.npz")) if mp.is_dir() else [mp]:
-                files[f"model/{p.name}"] = _file_sha(p)
-    return BodyStageParams(source=s.source, body=s.body, resynth=s.resynth, files_sha256=files)
+    if s.source != "resynth" or s.resynth is None:
+        return BodyStageParams(source=s.source, body=s.body, resynth=s.resynth)
+    from pipeline.sources.resynth.layout import find_uv_files, resolve_layout
+
+    # The files actually read enter the key by content; a missing canonical body fails here, before any work.
+    files = {
+        f"uv_assets/{k}": _file_sha(p)
+        for k, p in find_uv_files(s.resynth.uv_assets, s.body.uv_resolution).files().items()
+    }
+    obj = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map).canonical_body(s.resynth.canonical)
+    if obj is not None:
+        files["minimal_body_shape"] = _file_sha(obj)
+    if s.body.model_path is not None:
+        mp = Path(s.body.model_path)
+        for p in sorted(mp.rglob("*.npz")) if mp.is_dir() else [mp]:
+            files[f"model/{p.name}"] = _file_sha(p)
+    return ResynthBodyStageParams(source=s.source, body=s.body, resynth=s.resynth, files_sha256=files)
 
 
 def _frames_params(s: Subject) -> FramesStageParams:
     if s.source == "demo":
         return FramesStageParams(source="demo", garment=s.garment_spec().model_dump(mode="json"), frames=s.frames)
     assert s.resynth is not None
+    from pipeline.sources.resynth.layout import resolve_layout
+
+    lay = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map)
     h = hashlib.sha256()
-    for p in sorted((Path(s.resynth.root) / s.resynth.subject).rglob("*.npz")):
+    for p in sorted(lay.subject_dir.rglob("*.npz")):
         st = p.stat()
         h.update(f"{p.relative_to(s.resynth.root)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
-    if s.resynth.cut_map is not None:
-        h.update(_file_sha(Path(s.resynth.cut_map)).encode())
-    return FramesStageParams(
+    if lay.cut_map is not None:
+        h.update(_file_sha(lay.cut_map).encode())
+    return ResynthFramesStageParams(
         source="resynth", garment={}, frames=s.frames, resynth=s.resynth, files_fingerprint=h.hexdigest()
     )
 
@@ -121,12 +158,42 @@ class CutmapStageParams(_P):
     cutmap: dict[str, Any]
 
 
+class ResynthCutmapStageParams(CutmapStageParams):
+    source: Literal["ours", "official"]  # which cut map the artifact holds (stages.cutmap.source, resolved)
+    reader: str = RESYNTH_READER
+
+
+def resynth_cutmap_source(s: Subject) -> Literal["ours", "official"]:
+    """stages.cutmap.source of a ReSynth subject: as written, else 'official' when FreeCloth's cut_map.pkl is there
+    (what a FreeCloth user expects), else 'ours'. 'official' without the file is an error naming the paths searched."""
+    from pipeline.errors import ManifestError
+    from pipeline.sources.resynth.layout import resolve_layout
+
+    assert s.resynth is not None
+    lay = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map)
+    choice = s.cutmap_source()
+    if choice == "official" and lay.cut_map is None:
+        searched = ", ".join(str(p) for p in lay.cut_map_searched)
+        raise ManifestError(f"{s.id}: stages.cutmap.source: 'official' needs cut_map.pkl (searched: {searched})")
+    return choice or ("official" if lay.cut_map is not None else "ours")
+
+
 def _cutmap_params(s: Subject) -> CutmapStageParams:
-    return CutmapStageParams(cutmap=s.stage_models()["stages.cutmap"].model_dump(mode="json"))
+    cutmap = s.stage_models()["stages.cutmap"].model_dump(mode="json")
+    if s.source != "resynth":
+        return CutmapStageParams(cutmap=cutmap)
+    return ResynthCutmapStageParams(cutmap=cutmap, source=resynth_cutmap_source(s))
+
+
+class ShardStageParams(ShardParams):
+    # garment.type (demo and ReSynth manifests): recorded in subject.json, it sizes the generator (N_g), so a change
+    # rebuilds the shards (for ReSynth nothing else upstream depends on it)
+    garment: str | None = None
 
 
 def _shard_params(s: Subject) -> ShardParams:
-    return s.stages.shards
+    garment = s.garment.get("type")
+    return ShardStageParams(**s.stages.shards.model_dump(), garment=None if garment is None else str(garment))
 
 
 STAGES = (
@@ -177,7 +244,9 @@ STAGES = (
     ),
     Stage(
         "shards",
-        "4",
+        # 5: Parquet page checksums + per-row-group column CRCs (shard schema 2); 6: the condition sample-set pool
+        # (leg_pool_face / leg_pool_bary) in subject.npz and the garment type in subject.json (issue 11)
+        "6",
         ("body", "frames", "cutmap"),
         _shard_params,
         "pipeline.stages.shards:run_shards",

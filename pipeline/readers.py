@@ -12,11 +12,31 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.engine.io import load_npz, read_json
-from pipeline.errors import FreeclothError
+from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.stages.cutmap import LABEL_COLORS, LABEL_NAMES
 from pipeline.stages.frames import frame_path
-from pipeline.stages.shards import SCHEMA_VERSION, check_schema
+from pipeline.stages.shards_format import (
+    SCHEMA_VERSION,
+    check_schema,
+    open_shard,
+    read_frames_index,
+    read_row_group,
+    values_of,
+)
 
-__all__ = ["SCHEMA_VERSION", "check_schema", "gt_scan_mesh_loader"]
+__all__ = [
+    "LABEL_COLORS",
+    "LABEL_NAMES",
+    "SCHEMA_VERSION",
+    "check_schema",
+    "gt_scan_mesh_loader",
+    "open_shard",
+    "read_frames_index",
+    "read_row_group",
+    "shards_meta",
+    "shards_source",
+    "values_of",
+]
 
 
 def gt_scan_mesh_loader(shards: Path) -> Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None:
@@ -47,3 +67,33 @@ def gt_scan_mesh_loader(shards: Path) -> Callable[[int, np.ndarray], tuple[np.nd
         return f["scan_vertices"], f["scan_faces"]
 
     return load
+
+
+def shards_meta(shards: Path) -> dict[str, object]:
+    """What a ``shards`` artifact directory holds, from its ``subject.json``: {"subject": id, "cutmap_key": key,
+    "counts": {label: points}, "splits": [split names with a frames.parquet]}. A directory that is not a shards
+    artifact, or whose subject.json is unreadable, is a one-line `ArtifactError` naming the file."""
+    shards = Path(shards)
+    meta_path = shards / "subject.json"
+    if not (shards / "subject.npz").is_file() or not meta_path.is_file():
+        raise ArtifactError(f"{shards}: not a shards artifact (no subject.npz / subject.json)")
+    meta = read_json(meta_path)
+    if not isinstance(meta, dict) or not isinstance(meta.get("subject"), str):
+        raise ArtifactError(f"{meta_path}: subject: missing or not a string")
+    listed = meta.get("splits", [])
+    if not isinstance(listed, list):
+        raise ArtifactError(f"{meta_path}: splits: not a list")
+    splits = [str(s) for s in listed if (shards / str(s) / "frames.parquet").is_file()]
+    return {**meta, "splits": splits}
+
+
+def shards_source(shards: Path) -> str | None:
+    """The source ('demo' | 'resynth') of the frames upstream of a shards artifact (the `frames` artifact's
+    index.json), or None when that artifact is not next to it in the cache or does not say."""
+    try:
+        key = read_json(Path(shards) / "manifest.json")["inputs"]["frames"]["key"]
+        index = read_json(Path(shards).parent.parent / "frames" / str(key) / "index.json")
+    except (KeyError, TypeError, FreeclothError, OSError):
+        return None
+    src = index.get("source") if isinstance(index, dict) else None
+    return str(src) if src is not None else None

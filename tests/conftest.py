@@ -60,6 +60,9 @@ def make_cache(root):
     models.mkdir(parents=True, exist_ok=True)
     root.mkdir(parents=True, exist_ok=True)
     (root / "models").symlink_to(models, target_is_directory=True)
+    warp = default_cache_dir() / "warp"  # warp's compiled kernels (simulated garments): compiled once per machine
+    warp.mkdir(parents=True, exist_ok=True)
+    (root / "warp").symlink_to(warp, target_is_directory=True)
     return Cache(root)
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import socket
-import time
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +56,7 @@ def test_conventions_z_up_faces_minus_y_left_plus_x(body_model: AnnyBody) -> Non
     assert shoulder[2] - wrist[2] > 0.25 and wrist[0] - shoulder[0] > 0.2
 
 
-def test_rest_pose_and_lbs_round_trip(body_model: AnnyBody) -> None:
+def test_rest_pose_and_vertex_transforms_are_the_skinning_blend(body_model: AnnyBody) -> None:
     b = body_model
     rest = b.pose(b.rest_pose())
     np.testing.assert_allclose(rest.vertices, b.canonical_vertices, atol=1e-6)
@@ -67,10 +66,12 @@ def test_rest_pose_and_lbs_round_trip(body_model: AnnyBody) -> None:
     assert batch.vertices.shape == (5, 13348, 3) and batch.transforms.shape == (5, 13348, 4, 4)
     assert batch.vertices.dtype == np.float32 and batch.transforms.dtype == np.float32
     verts, transforms = batch  # unpacks
-    c = np.concatenate([b.canonical_vertices, np.ones((13348, 1), np.float32)], axis=1)
-    err = np.abs(np.einsum("bvij,vj->bvi", transforms, c)[..., :3] - verts).max()
-    print(f"\nT_i @ canonical vs posed vertices: max error {err:.2e} m")
-    assert err < 1e-5
+    # T_i recomputed per vertex from its skin indices and weights and the bone transforms (vertices themselves are
+    # checked against anny's own skinning in test_pose_matches_anny_forward)
+    assert batch.bone_transforms is not None
+    bones = batch.bone_transforms.astype(np.float64)[:, b.skin_indices]  # (B, V, K, 4, 4)
+    blend = np.einsum("vk,bvkij->bvij", b.skin_weights.astype(np.float64), bones)
+    np.testing.assert_allclose(transforms[..., :3, :], blend[..., :3, :], atol=2e-6)
     np.testing.assert_array_equal(transforms[..., 3, :], np.broadcast_to([0, 0, 0, 1], transforms[..., 3, :].shape))
     single = b.pose(poses[2])
     assert isinstance(single, PosedBody) and single.vertices.shape == (13348, 3)
@@ -178,9 +179,7 @@ def test_model_data_cache_is_used_without_annys_cache(body_model: AnnyBody, monk
 
     monkeypatch.setattr("anny.Anny.__init__", no_build)
     monkeypatch.setattr(anny.paths, "_ANNY_CACHE_DIR", [Path("/nonexistent/anny-cache")])
-    t0 = time.perf_counter()
     again = AnnyBody(cache_dir=default_cache_dir())
-    print(f"\nAnnyBody load from model data: {time.perf_counter() - t0:.2f} s")
     np.testing.assert_array_equal(again.canonical_vertices, body_model.canonical_vertices)
 
 

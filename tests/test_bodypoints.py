@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.body.anny import AnnyBody
 from pipeline.body.geometry import apply_transforms, face_normals
 from pipeline.body.points import (
     BodyPoints,
     interpolate,
+    lbs_blend_error,
     pixel_centers_uv,
     point_normals,
     point_transforms,
@@ -85,23 +87,55 @@ def test_points_lie_on_their_faces_with_outward_normals(body_model: AnnyBody, bo
     assert (np.einsum("ij,ij->i", n, fn) > 0).mean() > 0.999
 
 
-def test_point_transforms_reproduce_posed_body_points(body_model: AnnyBody, body_points: BodyPoints) -> None:
+def _subtree(parents: np.ndarray, root: int) -> np.ndarray:
+    """Bone ids of `root` and all its descendants."""
+    inside = np.zeros(len(parents), bool)
+    inside[root] = True
+    for j in range(len(parents)):  # parents precede their children
+        if parents[j] >= 0 and inside[parents[j]]:
+            inside[j] = True
+    return np.flatnonzero(inside)
+
+
+def _one_bone_pose(b: AnnyBody, rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate only upperleg01.L (world axis-angle): every bone of its subtree turns by R(rotvec), every other bone
+    stays. Returns (the posed vertex transforms (V, 4, 4), a (V,) = each vertex's skin weight on that subtree)."""
+    sub = _subtree(b.bone_parents, b.bone_index("upperleg01.L"))
+    posed = b.pose(b.pose_vector({"upperleg01.L": rotvec}))
+    w = np.where(np.isin(b.skin_indices, sub), b.skin_weights, 0.0).sum(axis=1) / b.skin_weights.sum(axis=1)
+    return posed.transforms, w
+
+
+def test_point_rotation_is_the_lbs_blend_of_the_bone_rotations(body_model: AnnyBody, body_points: BodyPoints) -> None:
+    """R_i against an independent computation: with one bone subtree turned by R (scipy), the per-point rotation is
+    a R + (1 - a) I, a = the point's barycentric blend of its corners' skin weight on that subtree."""
     b, bp = body_model, body_points
-    canon = interpolate(b.canonical_vertices, b.faces, bp)
-    rng = np.random.default_rng(12)
-    poses = (rng.normal(size=(4, b.pose_dim)) * 0.3).astype(np.float32)
-    poses[:, -3:] = rng.normal(size=(4, 3)) * 0.2
-    posed = b.pose_batch(poses)
-    worst = 0.0
-    for k in range(len(poses)):
-        target = interpolate(posed.vertices[k], b.faces, bp)
-        t = point_transforms(posed.transforms[k], b.faces, bp, b.canonical_vertices)
-        assert t.shape == (len(bp), 4, 4) and t.dtype == np.float32
-        err = np.linalg.norm(apply_transforms(t, canon) - target, axis=1).max()
-        worst = max(worst, float(err))
-        # the rotation part is the plain barycentric blend; only the translation is corrected (second order)
-        plain = point_transforms(posed.transforms[k], b.faces, bp)
-        np.testing.assert_array_equal(plain[:, :3, :3], t[:, :3, :3])
-        assert np.abs(plain[:, :3, 3] - t[:, :3, 3]).max() < 0.02
-    print(f"\nT_i round trip on body points: max error {worst:.2e} m")
-    assert worst < 1e-4
+    rotvec = np.array([-0.7, 0.25, 0.1])
+    transforms, w = _one_bone_pose(b, rotvec)
+    t = point_transforms(transforms, b.faces, bp, b.canonical_vertices)
+    assert t.shape == (len(bp), 4, 4) and t.dtype == np.float32
+    a = np.einsum("nk,nk->n", bp.bary.astype(np.float64), w[b.faces[bp.face]])
+    expected = a[:, None, None] * Rotation.from_rotvec(rotvec).as_matrix() + (1 - a)[:, None, None] * np.eye(3)
+    np.testing.assert_allclose(t[:, :3, :3], expected, atol=2e-6)
+    # all three regimes are exercised: rigidly on the leg, off it, and blended across the hip
+    assert (a > 1 - 1e-6).sum() > 1000 and (a < 1e-6).sum() > 10000 and ((a > 0.05) & (a < 0.95)).sum() > 200
+    # the translation correction leaves the rotation the plain blend
+    plain = point_transforms(transforms, b.faces, bp)
+    np.testing.assert_array_equal(plain[:, :3, :3], t[:, :3, :3])
+
+
+def test_lbs_blend_error_is_second_order_and_millimetric(body_model: AnnyBody, body_points: BodyPoints) -> None:
+    """The plain blend T_i [p_c, 1] misses the posed surface point only where a face's corner transforms differ."""
+    b, bp = body_model, body_points
+    transforms, w = _one_bone_pose(b, np.array([-0.9, 0.0, 0.0]))
+    err = lbs_blend_error(transforms, b.faces, bp, b.canonical_vertices)
+    assert err.shape == (len(bp),) and err.dtype == np.float32
+    # definition, from the posed mesh: the plain blend applied to p_c vs the barycentric point of the posed vertices
+    posed_v = np.einsum("vij,vj->vi", transforms[:, :3, :3], b.canonical_vertices) + transforms[:, :3, 3]
+    plain = point_transforms(transforms, b.faces, bp)
+    moved = apply_transforms(plain, interpolate(b.canonical_vertices, b.faces, bp))
+    np.testing.assert_allclose(err, np.linalg.norm(moved - interpolate(posed_v, b.faces, bp), axis=1), atol=2e-6)
+    corner_w = w[b.faces[bp.face]]
+    rigid = (corner_w.max(axis=1) - corner_w.min(axis=1)) < 1e-7  # corners share one transform: no error
+    assert rigid.sum() > 10000 and err[rigid].max() < 1e-6
+    assert 1e-4 < err.max() < 0.02  # across the hip: a mm-scale second-order term, not a gross one

@@ -227,3 +227,99 @@ def test_parallel_map_matches_serial(tmp_path: Path) -> None:
 def _square(x: int) -> int:
     assert mp.current_process() is not None
     return x * x
+
+
+# ------------------------------------------------------------------------------- manifests and orphans (issue 13)
+def _console():
+    import io
+
+    from rich.console import Console
+
+    buf = io.StringIO()
+    return Console(file=buf, width=400, soft_wrap=True), buf
+
+
+def test_verify_checks_the_manifest_itself(tmp_path: Path) -> None:
+    cache, pipe = Cache(tmp_path), make_pipeline()
+    art = pipe.run(Subj("s"), cache, ["b"])["b"].artifact
+    mpath = art.path / "manifest.json"
+    good = mpath.read_text()
+    assert verify(art) == [] and "manifest_sha256" in json.loads(good)
+    m = json.loads(good)
+    m["params"]["b"] = 3  # valid JSON, still the same files: the params no longer hash to the key
+    mpath.write_text(json.dumps(m))
+    problems = verify(art)
+    assert any("params/inputs changed" in p for p in problems) and any("manifest_sha256" in p for p in problems)
+    m = json.loads(good)
+    m["created_at"] = "1999-01-01T00:00:00+00:00"  # outside the key: only the checksum sees it
+    mpath.write_text(json.dumps(m))
+    assert verify(art) == [f"{mpath}: content changed (manifest_sha256 differs)"]
+    mpath.write_text(good[: len(good) // 2])
+    (problem,) = verify(art)
+    assert problem.startswith(f"{mpath}: not valid JSON")
+    m = json.loads(good)
+    del m["files"]["b.txt"]["size"]  # was a KeyError in verify
+    mpath.write_text(json.dumps(m))
+    assert verify(art)[0] == f"{mpath}: files.b.txt: expected {{size: int, sha256: 64 hex digits}}"
+
+
+def test_a_malformed_cached_manifest_is_one_line_and_force_rebuilds(tmp_path: Path) -> None:
+    from pipeline.errors import ArtifactError
+
+    cache, pipe = Cache(tmp_path), make_pipeline()
+    r = pipe.run(Subj("s"), cache, ["b"])
+    mpath = r["a"].artifact.path / "manifest.json"
+    m = json.loads(mpath.read_text())
+    del m["files"]
+    mpath.write_text(json.dumps(m))
+    with pytest.raises(ArtifactError, match=r"a/[0-9a-f]+/manifest\.json: files: missing .*--force a") as e:
+        pipe.run(Subj("s"), cache, ["b"])
+    assert "\n" not in str(e.value)
+    again = pipe.run(Subj("s"), cache, ["b"], force=["a"])
+    assert again["a"].status == "ran" and verify(again["a"].artifact) == []
+    (tmp_path / "refs" / "s" / "a.json").write_text("[]")
+    with pytest.raises(ArtifactError, match=r"refs/s/a\.json: key: missing"):
+        cache.refs()
+
+
+def test_inspect_verify_reports_a_deleted_manifest_and_dangling_refs(tmp_path: Path) -> None:
+    from commands.inspect import inspect_command
+
+    cache, pipe = Cache(tmp_path), make_pipeline()
+    r = pipe.run(Subj("s"), cache, ["c"])
+    con, buf = _console()
+    assert inspect_command(cache, None, True, False, False, con) == 0 and "all intact" in buf.getvalue()
+    (r["b"].artifact.path / "manifest.json").unlink()  # the artifact vanishes from the listing...
+    con, buf = _console()
+    assert inspect_command(cache, None, True, False, False, con) == 1  # ...but not from --verify
+    out = buf.getvalue()
+    assert f"{r['b'].artifact.path}: orphaned artifact folder (no manifest.json)" in out
+    assert "refs/s/b.json: refers to b/" in out and "all intact" not in out
+
+
+def test_inspect_verify_json_lists_cache_problems(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from commands.inspect import inspect_command
+
+    cache, pipe = Cache(tmp_path), make_pipeline()
+    r = pipe.run(Subj("s"), cache, ["a"])
+    (r["a"].artifact.path / "manifest.json").unlink()
+    (tmp_path / "artifacts" / "stray.txt").write_text("x")
+    con, _ = _console()
+    assert inspect_command(cache, None, True, True, False, con) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["checked"] == 0 and len(report["cache"]) == 3  # the orphan, the stray file, the dangling ref
+
+
+def test_inspect_when_every_parquet_file_is_unreadable(tmp_path: Path) -> None:
+    from commands.inspect import inspect_command
+
+    def run_pq(ctx: StageContext) -> dict:
+        (ctx.out_dir / "t.parquet").write_bytes(b"PAR1 not parquet at all")
+        return {}
+
+    cache = Cache(tmp_path)
+    pipe = Pipeline([Stage("p", "1", (), lambda s: PA(a=s.a), run_pq)])
+    key = pipe.run(Subj("s"), cache, ["p"])["p"].key
+    con, buf = _console()
+    assert inspect_command(cache, key[:12], False, False, False, con) == 0  # was StopIteration
+    assert "t.parquet: unreadable Parquet" in buf.getvalue()

@@ -16,33 +16,28 @@ import pytest
 import torch
 
 from commands.eval import eval_command
+from model.eval.cameras import OrthographicCamera
+from model.eval.exports import BRANCH_COLORS, ply_bytes, write_ply
 from model.eval.metrics import (
     FID_WEIGHTS_ENV,
     InceptionFID,
     chamfer_distance,
     feature_statistics,
+    fid_from_features,
     frechet_distance,
     locate_fid_weights,
     normal_consistency,
     normal_map_mse,
 )
-from model.eval.protocol import (
-    BRANCH_COLORS,
-    METRICS_JSON,
-    METRICS_MD,
-    compare_markdown,
-    eval_dir,
-    evaluate_run,
-    fid_from_features,
-    load_run,
-    ply_bytes,
-    up_axis_of,
-    write_ply,
-)
-from model.eval.render import OrthographicCamera, render_points
+from model.eval.plan import eval_dir, load_run, up_axis_of
+from model.eval.protocol import METRICS_JSON, METRICS_MD, evaluate_run
+from model.eval.render import render_points
+from model.eval.report import compare_markdown
 from model.net.freecloth import SubjectConstants
+from model.train.checkpoints import CHECKPOINT, load_checkpoint, save_checkpoint
+from model.train.config import TrainConfig
 from model.train.data import FrameDataset
-from model.train.loop import CHECKPOINT, TrainConfig, load_checkpoint, save_checkpoint, train
+from model.train.loop import train
 from pipeline.engine.io import load_png
 from pipeline.errors import FreeclothError
 
@@ -79,7 +74,8 @@ def runs(demo_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[st
 
 @pytest.fixture(scope="module")
 def evaluated(runs: dict[str, Path]) -> dict[str, Any]:
-    """The hybrid run evaluated on both test frames, 2 views at 128², one picture, a Poisson mesh, real FID."""
+    """The hybrid run evaluated on both test frames under both protocols (official primary), 2 views at 128², one
+    picture, a Poisson mesh, real FID."""
     return evaluate_run(runs["hybrid"], "test", views=VIEWS2, resolution=RES, pictures=1, mesh=True)
 
 
@@ -95,12 +91,21 @@ def test_metrics_json_keys_and_values(evaluated: dict[str, Any], runs: dict[str,
     assert m["variant"] == "hybrid" and m["split"] == "test" and m["n_frames"] == 2 == len(m["per_frame"])
     consts = SubjectConstants.load(demo_shards)
     assert m["n_eval_points"] == consts.n_points
+    assert m["primary_protocol"] == "official" and list(m["protocols"]) == ["official", "paper"]
+    assert m["overall"] == m["protocols"]["official"]["overall"] and m["render"]["normal_frame"] == "world"
+    assert m["protocols"]["paper"]["render"]["normal_frame"] == "view"
+    assert m["protocols"]["official"]["render"]["splat_shape"] == "square"
+    assert m["protocols"]["official"]["render"]["radius_px"] == 2.5
     o = m["overall"]
     for key in ("cd", "cd_1e-4", "cd_pred_to_gt", "cd_gt_to_pred", "nml", "nml_1e-1", "mse", "mse_1e-2", "fid"):
         assert o[key] is not None and math.isfinite(o[key]), key
     assert o["cd"] > 0 and o["cd"] == pytest.approx(o["cd_pred_to_gt"] + o["cd_gt_to_pred"])
     assert o["cd_1e-4"] == pytest.approx(o["cd"] * 1e4) and o["nml_1e-1"] == pytest.approx(o["nml"] * 10)
     assert 0 < o["nml"] <= 2.0
+    paper = m["protocols"]["paper"]["overall"]
+    assert paper["cd_gt_to_pred"] == pytest.approx(o["cd_gt_to_pred"])  # scan → model is the same in both
+    assert paper["cd_pred_to_gt"] > o["cd_pred_to_gt"]  # the point distance bounds its normal component
+    assert paper["nml"] == pytest.approx(3 * o["nml"])  # ‖·‖₁ vs its mean over the 3 components
     assert o["fid_images"] == 2 * len(VIEWS2) and o["fid"] > 0
     assert set(m["views"]) == set(VIEWS2)
     for v, s in m["views"].items():
@@ -128,10 +133,52 @@ def test_metrics_json_keys_and_values(evaluated: dict[str, Any], runs: dict[str,
     gt = ds[row["index"]]
     cloud = trimesh.load(ply, process=False)
     assert len(cloud.vertices) == row["n_eval"]
-    assert chamfer_distance(cloud.vertices, gt["scan_xyz"]) == pytest.approx(row["cd"], rel=1e-6)
+    assert chamfer_distance(cloud.vertices, gt["scan_xyz"]) == pytest.approx(row["protocols"]["paper"]["cd"], rel=1e-6)
+    # the official CD, from scratch in float64: point-to-plane pred → GT + squared GT → pred
+    from scipy.spatial import cKDTree
+
+    pv, gp, gn = np.asarray(cloud.vertices, np.float64), gt["scan_xyz"].astype(np.float64), gt["scan_normal"]
+    _, j = cKDTree(gp).query(pv)
+    d_back, _ = cKDTree(pv).query(gp)
+    plane = np.mean(np.einsum("ij,ij->i", gp[j] - pv, gn[j].astype(np.float64)) ** 2) + np.mean(d_back**2)
+    assert row["cd"] == row["protocols"]["official"]["cd"] == pytest.approx(plane, rel=1e-6)
     # Poisson mesh of the pictured frame
     mesh = trimesh.load(out / evaluated["files"]["meshes"][0], process=False)
     assert len(mesh.faces) > 1000
+
+
+def test_official_protocol_defaults_render_1024_squares_in_the_world_frame(
+    runs: dict[str, Path], tmp_path: Path
+) -> None:
+    kw: dict[str, Any] = {"frames": 1, "views": ("front",), "pictures": 0, "fid": False, "gt_mesh": False}
+    m = evaluate_run(runs["deform-only"], "test", out_dir=tmp_path, protocols="official", **kw)
+    assert list(m["protocols"]) == ["official"]
+    r = m["render"]
+    assert (r["resolution"], r["radius_px"], r["splat_shape"], r["normal_frame"]) == (1024, 2.5, "square", "world")
+    assert r["camera"] == "pinhole (official)"
+    assert 0 < m["views"]["front"]["coverage_gt"] < 1  # the official camera frames the demo body
+    with pytest.raises(FreeclothError, match="--protocol"):
+        evaluate_run(runs["deform-only"], "test", out_dir=tmp_path, protocols="ours", **kw)
+    with pytest.raises(FreeclothError, match="--splat"):
+        evaluate_run(runs["deform-only"], "test", out_dir=tmp_path, splat="big", **kw)
+
+
+def test_square_splats_and_world_frame_normals() -> None:
+    from model.eval.cameras import canonical_rotation
+
+    cam = OrthographicCamera.create(center=(0.0, 0.0, 0.0), extent=1.0, resolution=65, up_axis="z")
+    p = np.zeros((1, 3), np.float32)  # projects onto the centre of pixel (32, 32)
+    n = np.asarray([[0.6, 0.0, 0.8]], np.float32)  # anny frame (Z up)
+    disk = render_points(p, n, cam, "front", radius=2.5)
+    square = render_points(p, n, cam, "front", radius=2.5, shape="square")
+    assert int(disk.mask.sum()) == 21 and int(square.mask.sum()) == 25  # a pixel-centred point: r² ≤ 6.25 vs 5 × 5
+    # world frame: the canonical (Y up) normal whatever the view; view frame: rotated with the view
+    world = canonical_rotation("z") @ n[0]
+    for view in ("front", "back", "left"):
+        w = render_points(p, n, cam, view, radius=2.5, normal_frame="world")
+        np.testing.assert_allclose(w.normal[w.mask][0].numpy(), world, atol=1e-6)
+    back = render_points(p, n, cam, "back", radius=2.5)
+    assert not np.allclose(back.normal[back.mask][0].numpy(), world, atol=1e-3)
 
 
 def test_deform_only_regions_and_determinism(runs: dict[str, Path], tmp_path: Path) -> None:

@@ -26,7 +26,7 @@ from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part, point_parts
 from pipeline.body.points import interpolate, point_normals, point_transforms, rasterize_uv
 from pipeline.engine.io import save_npz, write_json
 from pipeline.errors import ArtifactError
-from pipeline.stages.shards import leg_condition_ids, write_split
+from pipeline.stages.shards import leg_condition_ids, leg_condition_pool, write_split
 
 SYNTH_SUBJECT = "synthetic-skirt"
 
@@ -88,6 +88,7 @@ def write_synthetic_shards(
     cut[np.isin(bp_part, [int(p) for p in UNCLOTHED_PARTS])] = 0
     cut[np.isin(bp_part, [Part.UPPERLEG_L, Part.UPPERLEG_R])] = 2
     skirt_face = np.isin(vparts[faces], [Part.UPPERLEG_L, Part.UPPERLEG_R]).any(axis=1)  # under the skirt
+    pool_face, pool_bary = leg_condition_pool(canonical, faces, vparts, leg_samples, n_sets=4, seed=seed)
 
     save_npz(
         root / "subject.npz",
@@ -102,6 +103,8 @@ def write_synthetic_shards(
         bp_part=bp_part,
         cutmap=cut,
         leg_ids=leg_condition_ids(bp_part, leg_samples, seed=seed),
+        leg_pool_face=pool_face,
+        leg_pool_bary=pool_bary,
     )
     counts = {str(k): int((cut == k).sum()) for k in (0, 1, 2)}
     write_json(root / "subject.json", {"subject": SYNTH_SUBJECT, "cutmap_key": f"synthetic-{seed}", "counts": counts})
@@ -467,9 +470,15 @@ def test_no_generated_region_builds_no_generator(synthetic_shards: Path) -> None
     assert model.generator is None and model.n_generated == 0
     assert model.n_output_points == consts.n_points
     # too few condition points for the part encoder's first grouping level: a clear error
-    few = dataclasses.replace(consts, leg_ids=consts.leg_ids[:, :8])
-    with pytest.raises(ArtifactError, match=r"leg_ids: 8 condition points per part.*leg_samples"):
+    assert consts.leg_pool_face is not None and consts.leg_pool_bary is not None
+    few = dataclasses.replace(
+        consts, leg_pool_face=consts.leg_pool_face[..., :8], leg_pool_bary=consts.leg_pool_bary[..., :8, :]
+    )
+    with pytest.raises(ArtifactError, match=r"condition sets \(pool\): 8 points per part.*leg_samples"):
         FreeCloth(ModelConfig.tiny(), few)
+    legacy = dataclasses.replace(consts, leg_ids=consts.leg_ids[:, :8])
+    with pytest.raises(ArtifactError, match=r"condition sets \(uv\): 8 points per part"):
+        FreeCloth(ModelConfig.tiny().replace(condition_sampling="uv"), legacy)
 
 
 def test_subject_constants_errors_name_the_field(synthetic_shards: Path) -> None:
@@ -481,3 +490,184 @@ def test_subject_constants_errors_name_the_field(synthetic_shards: Path) -> None
     arrays["cutmap"] = arrays["cutmap"][:-1]
     with pytest.raises(ArtifactError, match="cutmap"):
         SubjectConstants.from_arrays(arrays, "x.npz")
+
+
+# ------------------------------------------------------------------------------ official options and the pool
+
+
+def _official_tiny() -> ModelConfig:
+    """tiny sizes with the official options."""
+    return ModelConfig.tiny().replace(
+        flip="posed-x", condition_normals="face", body_normals="face", unclothed_normals="predicted"
+    )
+
+
+def test_official_flip_negates_x_of_the_posed_condition_only(synthetic_shards: Path) -> None:
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(3, 4, 10, 9, generator=g)
+    flip = torch.tensor([True, False, True])
+    once = flip_condition(cond, flip, "posed-x")
+    assert torch.equal(flip_condition(once, flip, "posed-x"), cond)
+    expect = cond[0].clone()
+    expect[..., [3, 6]] *= -1  # x of posed xyz and posed normal; canonical xyz and the part order stay
+    assert torch.equal(once[0], expect) and torch.equal(once[1], cond[1])
+    torch.manual_seed(0)
+    model = FreeCloth(_official_tiny(), SubjectConstants.load(synthetic_shards)).eval()
+    batch = _batch(synthetic_shards, [0, 1, 2])
+    c = model.condition(batch["verts_xyz"])
+    xyz, nrm = model.generate(c, flip)
+    # from scratch: negate x of the posed channels, group the (unchanged) canonical points anew, negate x back
+    enc, gen = model.part_encoder, model.generator
+    assert enc is not None and gen is not None
+    ref_xyz, ref_nrm = gen(enc(flip_condition(c, None, "posed-x"), recompute_topology=True))
+    sign = torch.tensor([-1.0, 1.0, 1.0])
+    for b in (0, 2):
+        torch.testing.assert_close(xyz[b], ref_xyz[b] * sign, atol=2e-5, rtol=0)
+        torch.testing.assert_close(nrm[b], ref_nrm[b] * sign, atol=2e-5, rtol=0)
+    torch.testing.assert_close(xyz[1], model.generate(c)[0][1], atol=2e-5, rtol=0)
+
+
+def test_official_normals_are_face_normals_and_predicted_on_unclothed_points(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    torch.manual_seed(0)
+    model = FreeCloth(_official_tiny(), consts).eval()
+    v, f = consts.canonical_vertices.double().numpy(), consts.faces.numpy()
+    # body-point normals: the canonical triangle's normal, as the pipeline's body.normals = face computes them
+    ref = point_normals(v, f, _bp_of(consts), kind="face")
+    order = torch.cat([model.idx_unclothed, model.idx_deformed]).numpy()
+    np.testing.assert_allclose(model.body_normal.numpy(), ref[order], atol=1e-6)
+    batch = _batch(synthetic_shards, [0, 3])
+    # condition normals: the posed triangle's (numpy, float64)
+    cond = model.condition(batch["verts_xyz"]).double().numpy()
+    verts = batch["verts_xyz"][1].double().numpy()
+    tri = verts[model.leg_corners[0].numpy()]  # set 0's triangles: (P, L, 3 corners, 3)
+    n = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    np.testing.assert_allclose(cond[1, ..., 6:9], n / np.linalg.norm(n, axis=-1, keepdims=True), atol=1e-5)
+    # unclothed points: still the posed body points, no residual, but the decoder's normals
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    ours = FreeCloth(ModelConfig.tiny().replace(body_normals="face"), consts).eval()
+    ref_out = ours(batch["verts_xyz"], batch["verts_transform"])
+    assert torch.equal(out.branch_points(UNCLOTHED), ref_out.branch_points(UNCLOTHED))
+    nu = model.n_unclothed
+    assert not torch.allclose(out.normals[:, :nu], ref_out.normals[:, :nu], atol=1e-2)
+    assert torch.count_nonzero(out.residuals[:, consts.cutmap == UNCLOTHED]) == 0
+    assert torch.count_nonzero(out.displacement[:, :nu]) == 0
+
+
+def _bp_of(consts: SubjectConstants):  # type: ignore[no-untyped-def]
+    from pipeline.body.points import BodyPoints
+
+    n = consts.n_points
+    return BodyPoints(consts.bp_face.numpy(), consts.bp_bary.numpy(), np.zeros((n, 2), np.int32), 48)
+
+
+def test_displacement_is_the_posed_offset_from_the_body(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    ds = FrameDataset(synthetic_shards, "train")
+    items = [ds[i] for i in (0, 5)]
+    batch = collate(items)
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    idx = torch.nonzero(consts.cutmap == DEFORMED).flatten().numpy()
+    nu = model.n_unclothed
+    for b, item in enumerate(items):  # x_d − p_i (the posed body point of the shards) = R_i r_c
+        ref = out.branch_points(DEFORMED)[b].double().numpy() - item["body_xyz"][idx].astype(np.float64)
+        np.testing.assert_allclose(out.displacement[b, nu:].double().numpy(), ref, atol=3e-6)
+
+
+def test_condition_sets_vary_per_item_without_regrouping(synthetic_shards: Path) -> None:
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    assert consts.leg_pool_face is not None and model.n_condition_sets == consts.leg_pool_face.shape[0] == 4
+    batch = _batch(synthetic_shards, [0, 1, 2])
+    sets = torch.tensor([0, 3, 1])
+    flip = torch.tensor([False, True, True])
+    out = model(batch["verts_xyz"], batch["verts_transform"], flip, sets)
+    for b in range(3):  # a mixed batch equals its items one by one
+        one = model(
+            batch["verts_xyz"][b : b + 1], batch["verts_transform"][b : b + 1], flip[b : b + 1], sets[b : b + 1]
+        )
+        torch.testing.assert_close(one.generated[0], out.generated[b], atol=2e-5, rtol=0)
+    # another set is other points: another condition and another garment; set 0 is what predict uses
+    other = model(batch["verts_xyz"], batch["verts_transform"], None, torch.tensor([2, 2, 2]))
+    assert not torch.allclose(other.generated, model(batch["verts_xyz"], batch["verts_transform"]).generated, atol=1e-4)
+    c0, c2 = model.condition(batch["verts_xyz"]), model.condition(batch["verts_xyz"], torch.tensor([2, 2, 2]))
+    assert not torch.allclose(c0[..., :3], c2[..., :3])
+    # each set's grouping is the one of its own canonical points
+    enc = model.part_encoder
+    assert enc is not None
+    ref, _ = model.generator(enc(c2, recompute_topology=True))  # type: ignore[misc]
+    torch.testing.assert_close(other.generated, ref, atol=2e-5, rtol=0)
+    with pytest.raises(ValueError, match="cond_set"):
+        model(batch["verts_xyz"], batch["verts_transform"], None, torch.tensor([0, 1, 4]))
+    # "first" and "uv" build one set only
+    for sampling in ("first", "uv"):
+        m = FreeCloth(ModelConfig.tiny().replace(condition_sampling=sampling), consts)
+        assert m.n_condition_sets == 1
+
+
+def test_the_pool_is_distinct_and_area_uniform_unlike_the_legacy_uv_set(body_model) -> None:  # type: ignore[no-untyped-def]
+    from pipeline.body.geometry import face_areas
+
+    v, f, vp = (np.asarray(a) for a in (body_model.canonical_vertices, body_model.faces, body_model.vertex_parts))
+    bp = rasterize_uv(body_model.corner_uvs, 256)
+    legacy = leg_condition_ids(point_parts(vp, f, bp.face, bp.bary), 2048, seed=0)
+    face, bary = leg_condition_pool(v, f, vp, 2048, 4, seed=0)
+    assert face.shape == (4, 4, 2048) and bary.shape == (4, 4, 2048, 3)
+    np.testing.assert_allclose(bary.sum(-1), 1.0, atol=1e-6)
+    area = face_areas(v, f)
+
+    def chi2(faces: np.ndarray, part: Part) -> float:
+        """χ² (9 dof) of the points on the part's interior triangles over 10 equal-area bins of them."""
+        inner = np.flatnonzero((vp[f] == int(part)).all(1))
+        cum = np.cumsum(area[inner]) / area[inner].sum()
+        edges = inner[np.searchsorted(cum, np.linspace(0, 1, 11)[1:-1])]
+        counts = np.bincount(np.searchsorted(edges, faces[np.isin(faces, inner)], side="right"), minlength=10)
+        return float(((counts - counts.mean()) ** 2 / counts.mean()).sum())
+
+    pool_chi2, legacy_chi2 = [], []
+    for j, part in enumerate(LEG_PARTS):
+        for k in range(4):
+            key = np.concatenate([face[k, j, :, None], bary[k, j]], axis=1)
+            assert len(np.unique(key, axis=0)) == 2048  # distinct points
+            assert (point_parts(vp, f, face[k, j], bary[k, j]) == int(part)).all()  # on the part
+            pool_chi2.append(chi2(face[k, j], part))
+        legacy_chi2.append(chi2(bp.face[legacy[j]], part))
+    assert float(np.mean(pool_chi2)) < 18  # χ²(9) has mean 9 for an area-uniform draw
+    assert min(legacy_chi2) > 40  # the UV layout's density is not area-uniform
+    assert min(len(np.unique(r)) for r in legacy) < 0.6 * 2048  # and drawn with replacement
+
+
+def test_loss_forms_on_a_model_output(synthetic_shards: Path) -> None:
+    from model.train.config import LossConfig
+    from model.train.losses import compute_losses
+
+    consts = SubjectConstants.load(synthetic_shards)
+    model = _model(synthetic_shards)
+    ds = FrameDataset(synthetic_shards, "train")
+    items = [ds[i] for i in (1, 4)]
+    batch = collate(items)
+    out = model(batch["verts_xyz"], batch["verts_transform"])
+    official = compute_losses(model, out, batch["scan_xyz"], batch["scan_normal"], LossConfig())
+    paper = compute_losses(model, out, batch["scan_xyz"], batch["scan_normal"], LossConfig.paper())
+    idx = torch.nonzero(consts.cutmap == DEFORMED).flatten().numpy()
+    nu, nd = model.n_unclothed, len(idx)
+    sq_posed, sq_canon = 0.0, 0.0
+    for b, item in enumerate(items):  # independent: x_d − p_i from the shards' posed points and transforms
+        d = out.branch_points(DEFORMED)[b].double().numpy() - item["body_xyz"][idx].astype(np.float64)
+        r_c = np.linalg.solve(item["body_transform"][idx, :3, :3].astype(np.float64), d[..., None])[..., 0]
+        sq_posed += float((d**2).sum())
+        sq_canon += float((r_c**2).sum())
+    # official: mean over B · (N_u + N_d) · 3 posed components (zeros on unclothed); paper: mean_d ‖r_c‖²
+    assert float(official["residual"]) == pytest.approx(sq_posed / (2 * (nu + nd) * 3), rel=1e-4)
+    assert float(paper["residual"]) == pytest.approx(sq_canon / (2 * nd), rel=1e-4)
+    # codes: official mean squares of the vertex codes; paper ‖·‖² of the codes interpolated at the deformed points
+    z = model.local_codes.detach().double().numpy()
+    corners = consts.faces.numpy()[consts.bp_face.numpy()[idx]]
+    z_i = (z[corners] * consts.bp_bary.numpy()[idx][..., None]).sum(1)
+    h = model.global_code.detach().double().numpy()
+    assert float(paper["code"]) == pytest.approx(float((z_i**2).sum(1).mean() + (h**2).sum()), rel=1e-5)
+    assert float(official["code"]) == pytest.approx(float((z**2).mean() + (h**2).mean()), rel=1e-5)
+    # Chamfer / normal forms: the same matches, point vs plane m2s, ‖·‖₁ vs its mean
+    assert float(paper["s2m"]) == pytest.approx(float(official["s2m"]), rel=1e-6)
+    assert float(paper["m2s"]) > float(official["m2s"])

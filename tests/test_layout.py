@@ -18,6 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Keys of the demo DAG planned before the restructure into engine / body / sources / stages (issue 10). A change of
 # these means a stage's params or version changed: bump deliberately and update them together.
+# shards: v5 (Parquet page checksums + column CRCs), then v6 (issue 11: the condition sample-set pool in subject.npz
+# and the garment type, now also a shards param, in subject.json); body … cutmap unchanged.
 DEMO_KEYS = {
     "demo-skirt": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
@@ -25,7 +27,7 @@ DEMO_KEYS = {
         "render": "fbf13a98b99298012f6837f1628cae40d09baaa6195d528cfd41aa55ac9936a7",
         "segment": "3c86cdb940cc39b09dfb97423e03326d8e6736055c2d18c9afe4bfdd634402b1",
         "cutmap": "d71b33de4a61d05699880c3ac5741f861a6e43a51a27cf9e87aebf373867cfbf",
-        "shards": "e56880dbcd53644448ec6d577775ff695e050afbeae4b5e6ba1a24f4158200e0",
+        "shards": "faeec99db614ec4a7aeb19b53463c47480d62237ae9f001d03b3ac29d6bc8800",
     },
     "demo-dress": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
@@ -33,7 +35,7 @@ DEMO_KEYS = {
         "render": "801472c8962eca6ca4ddc641acb915a49c568b296bba52c51671e2287a57dda9",
         "segment": "d0a1d90f9bbc5a7c697454cd59708b0cca2a12187477fbfb77badc27121ef562",
         "cutmap": "a0d5121deccd82b55b5136313cd9bca0e724abfd11d3618355207f3097f86ae5",
-        "shards": "28b3b9932d7b14a58aee9957e1c9cec049cf53d026e67b65ffdc2326314db4fa",
+        "shards": "040317f12e9360c1bbab84453ccbfba0a6e63eab024dac80d037bbab1d00906a",
     },
     "demo-longdress": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
@@ -41,7 +43,7 @@ DEMO_KEYS = {
         "render": "7f5cff10d26f815cc5aad6f0bca1441d1dd7cc5223e91ba294eced1d3d46a9d4",
         "segment": "8fcee99bfcad6148bcd587feafb95a0e2dfecdfa0b0017ab643d56809d9b3cb0",
         "cutmap": "2eeaa88dfad86229ddb24c09abada626942803494105df1eb07fb06d2af17857",
-        "shards": "e265e9d0831a5f74b82395cc593369b3fe8c9ed3ea4fb7181de761adbb56b3e4",
+        "shards": "d7d211f9ef03803b8e110e0bb81688811b41dc3eed4e02afd45270c19e63a5f6",
     },
 }
 

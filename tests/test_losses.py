@@ -90,39 +90,79 @@ def test_normal_loss_uses_the_nearest_gt_normal() -> None:
     assert math.isclose(float(rec_b.normal_loss), float(expect), rel_tol=1e-5)
 
 
+def test_point_to_point_chamfer_and_summed_normal_l1_are_the_paper_forms() -> None:
+    gt = _plane()
+    pred = gt + torch.tensor([0.003, 0.0, 0.004])  # 5 mm off the nearest GT point, 4 mm off its plane
+    plane = reconstruction_losses(pred, _up(pred), gt, _up(gt))
+    point = reconstruction_losses(pred, _up(pred), gt, _up(gt), m2s="point")
+    assert math.isclose(float(plane.m2s), 0.004**2, rel_tol=1e-3)
+    assert math.isclose(float(point.m2s), 0.005**2, rel_tol=1e-3)
+    assert torch.equal(point.s2m, plane.s2m)
+    # the paper's ‖·‖₁ is the sum over the components: 3× the official mean for any error
+    g = torch.Generator().manual_seed(1)
+    n_pred = torch.nn.functional.normalize(torch.randn(pred.shape, generator=g), dim=-1)
+    mean = reconstruction_losses(pred, n_pred, gt, _up(gt))
+    summed = reconstruction_losses(pred, n_pred, gt, _up(gt), normal_reduction="sum")
+    ref = (n_pred - _up(gt)).abs().sum(-1).mean()  # every prediction's nearest GT normal is +z
+    assert math.isclose(float(summed.normal_loss), float(ref), rel_tol=1e-6)
+    assert math.isclose(float(summed.normal_loss), 3 * float(mean.normal_loss), rel_tol=1e-6)
+    with pytest.raises(ValueError, match="m2s"):
+        reconstruction_losses(pred, n_pred, gt, _up(gt), m2s="plain")  # type: ignore[arg-type]
+
+
 def test_residual_and_code_losses() -> None:
     residual = torch.zeros(2, 10, 3)
     residual[0, 0] = torch.tensor([0.01, 0.02, 0.02])  # ‖r‖² = 9e-4
     assert math.isclose(float(residual_loss(residual)), 9e-4 / (2 * 10 * 3), rel_tol=1e-6)
+    assert math.isclose(float(residual_loss(residual, "paper")), 9e-4 / (2 * 10), rel_tol=1e-6)
     local = torch.full((1, 100, 64), 0.1)
     glob = torch.full((1, 64), 0.2)
     assert math.isclose(float(code_loss(local, glob)), 0.01 + 0.04, rel_tol=1e-5)
+    # paper: squared norms (64 components) instead of mean squares
+    assert math.isclose(float(code_loss(local, glob, "paper")), 64 * 0.01 + 64 * 0.04, rel_tol=1e-5)
+    with pytest.raises(ValueError, match="residual form"):
+        residual_loss(residual, "ours")  # type: ignore[arg-type]
 
 
 def _sphere_sdf(points: torch.Tensor, radius: float = 0.1) -> torch.Tensor:
     return points.norm(dim=-1) - radius
 
 
-def test_collision_penalises_points_inside_and_near_the_body() -> None:
-    pts = torch.tensor(
-        [
-            [[0.0, 0.0, 0.0], [0.102, 0.0, 0.0], [0.2, 0.0, 0.0]],  # sdf −0.1 → 0.105, 0.002 → 0.003, 0.1 → 0
-            [[0.0, 0.09, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, 0.5]],  # sdf −0.01 → 0.015
-        ]
-    )
-    expected = (0.105 + 0.003 + 0.015) / 2
-    assert math.isclose(float(collision_loss(pts, _sphere_sdf)), expected, rel_tol=1e-5)
-    sdf = _sphere_sdf(pts)
-    assert math.isclose(float(collision_loss(pts, sdf)), expected, rel_tol=1e-5)
-    assert math.isclose(float(collision_loss(pts, sdf[..., None])), expected, rel_tol=1e-5)
-    assert float(collision_loss(pts, sdf, eps=0.0)) == pytest.approx((0.1 + 0.01) / 2, rel=1e-5)
-    # the gradient pushes the inside point outwards (along −∇sdf of the loss)
-    p = pts.clone().requires_grad_(True)
+_PTS = torch.tensor(
+    [
+        [[0.0, 0.0, 0.0], [0.102, 0.0, 0.0], [0.2, 0.0, 0.0]],  # sdf −0.1, +0.002, +0.1
+        [[0.0, 0.097, 0.0], [0.0, 0.0, 0.5], [0.0, 0.09, 0.0]],  # sdf −0.003, +0.4, −0.01
+    ]
+)
+
+
+def test_official_collision_counts_only_points_deeper_than_the_threshold() -> None:
+    # official: Σ −sdf over sdf < −0.005, / B: the −0.003 point (inside, but shallow) and the outside ones are free
+    expected = (0.1 + 0.01) / 2
+    for sdf in (_sphere_sdf, _sphere_sdf(_PTS), _sphere_sdf(_PTS)[..., None]):
+        assert math.isclose(float(collision_loss(_PTS, sdf)), expected, rel_tol=1e-5)
+    assert math.isclose(float(collision_loss(_PTS, _sphere_sdf, threshold=0.0)), (0.1 + 0.003 + 0.01) / 2, rel_tol=1e-5)
+    # gradient: only the deep points, pushed outwards (−∇sdf); the shallow inside point gets none
+    p = _PTS.clone().requires_grad_(True)
     collision_loss(p, _sphere_sdf).backward()
     assert p.grad is not None
-    assert float(p.grad[1, 0, 1]) < 0 and float(p.grad[0, 2].abs().sum()) == 0.0
+    assert float(p.grad[1, 2, 1]) < 0 and float(p.grad[0, 0].abs().sum()) == 0.0  # sdf = −r at the centre: ∇ is 0/0
+    assert float(p.grad[1, 0].abs().sum()) == 0.0 and float(p.grad[0, 1].abs().sum()) == 0.0
     with pytest.raises(ValueError, match="sdf"):
-        collision_loss(pts, sdf[:, :2])
+        collision_loss(_PTS, _sphere_sdf(_PTS)[:, :2])
+
+
+def test_paper_collision_is_a_mean_margin_outside_the_body() -> None:
+    # paper: mean over all B · N_g points of max(ε − sdf, 0), ε = 5 mm
+    eps = 0.005
+    per_point = [0.105, 0.003, 0.0, 0.008, 0.0, 0.015]
+    expected = sum(per_point) / 6
+    assert math.isclose(float(collision_loss(_PTS, _sphere_sdf, form="paper")), expected, rel_tol=1e-5)
+    assert math.isclose(float(collision_loss(_PTS, _sphere_sdf, threshold=eps, form="paper")), expected, rel_tol=1e-5)
+    # a point 2 mm outside is still pushed out (inside the margin); one 1 dm outside is not
+    p = _PTS.clone().requires_grad_(True)
+    collision_loss(p, _sphere_sdf, form="paper").backward()
+    assert p.grad is not None and float(p.grad[0, 1, 0]) < 0 and float(p.grad[0, 2].abs().sum()) == 0.0
 
 
 def test_loss_weights_schedule_and_total() -> None:

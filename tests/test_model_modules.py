@@ -47,7 +47,7 @@ def _forbid_grouping(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_paper_parameter_counts_match_the_paper() -> None:
-    cfg = ModelConfig.paper()
+    cfg = ModelConfig.official()  # the released sizes: the paper table's count
     counts = parameter_counts(cfg)
     print("\nparameter counts (paper):", counts)
     print("parameter counts (tiny):", parameter_counts(ModelConfig.tiny()))
@@ -65,7 +65,7 @@ def test_paper_parameter_counts_match_the_paper() -> None:
 
 
 def test_config_round_trip_and_errors() -> None:
-    for name in ("paper", "tiny"):
+    for name in ("official", "paper", "ours", "tiny"):
         cfg = model_config(name)
         assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(FreeclothError, match="unknown preset 'huge'"):
@@ -80,7 +80,7 @@ def test_config_round_trip_and_errors() -> None:
 
 
 def test_paper_modules_forward_on_small_inputs() -> None:
-    cfg = ModelConfig.paper()
+    cfg = ModelConfig.official()
     torch.manual_seed(0)
     b, v = 2, 2100  # the first SA level needs ≥ 2048 points
     enc = PointNet2LocalEncoder(cfg.local_encoder)

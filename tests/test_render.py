@@ -1,4 +1,4 @@
-"""model.eval.render: cameras/views, z-buffered splatting, and agreement with ray-cast mesh normal maps."""
+"""model.eval.cameras, model.eval.render: views, z-buffered splatting, agreement with ray-cast mesh normal maps."""
 
 from __future__ import annotations
 
@@ -9,18 +9,8 @@ import pytest
 import torch
 import trimesh
 
-from model.eval.render import (
-    VIEWS,
-    OrthographicCamera,
-    PinholeCamera,
-    RenderResult,
-    auto_point_radius,
-    canonical_rotation,
-    normal_to_rgb,
-    render_mesh_normals,
-    render_points,
-    view_rotation,
-)
+from model.eval.cameras import VIEWS, OrthographicCamera, PinholeCamera, canonical_rotation, view_rotation
+from model.eval.render import RenderResult, auto_point_radius, normal_to_rgb, render_mesh_normals, render_points
 from pipeline.body.geometry import sample_surface
 
 # Agreement bounds between the splatted point cloud and the ray-cast mesh of the same surface, in [-1, 1] normal units

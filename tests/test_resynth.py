@@ -17,12 +17,16 @@ from pipeline.body.arrays import BODY_ARRAYS, BODY_KEYS
 from pipeline.body.parts import Part
 from pipeline.body.points import BodyPoints, pixel_centers_uv, rasterize_uv
 from pipeline.body.reconstruct import scan_mesh_from_points
-from pipeline.body.smplx import SMPLX_JOINT_PARTS, SMPLX_TO_FREECLOTH, load_obj_vertices, load_smplx_model
+from pipeline.body.smplx import (
+    SMPLX_JOINT_PARTS,
+    SMPLX_PARENTS,
+    SMPLX_TO_FREECLOTH,
+    load_obj_vertices,
+    load_smplx_model,
+)
 from pipeline.errors import FreeclothError
 from pipeline.sources.resynth.assets import (
-    UV_BARY_FILE,
     UV_FACES_FILE,
-    UV_MASK_FILE,
     body_arrays_from_smplx,
     corner_uvs_from_raster,
     load_uv_assets,
@@ -43,9 +47,11 @@ from pipeline.sources.resynth.frames import (
     resynth_index,
     rotation_distance,
 )
+from pipeline.sources.resynth.layout import uv_file_names
 
 SUBJECT = "rp_test_posed_001"
 RES = 128
+UV_MASK_FILE, UV_BARY_FILE = uv_file_names(RES)  # the file names carry the raster side, as POP's do
 A = SMPLX_TO_FREECLOTH
 
 
@@ -93,7 +99,7 @@ def _write_model(folder: Path, v: np.ndarray, f: np.ndarray, j: np.ndarray, uvs:
     w = np.full((len(v), 55), 0.3 / 54)
     w[np.arange(len(v)), j] = 0.7
     kin = np.zeros((2, 55), dtype=np.uint32)
-    kin[0] = np.r_[2**32 - 1, np.arange(54)]
+    kin[0] = np.where(SMPLX_PARENTS < 0, 2**32 - 1, SMPLX_PARENTS)  # the root stored as uint32 max, as SMPL-X does
     kin[1] = np.arange(55)
     extra: dict[str, Any] = {}
     if uvs is not None:
@@ -210,6 +216,7 @@ def _one_line(e: pytest.ExceptionInfo[FreeclothError]) -> str:
 def test_uv_assets_round_trip(world: dict[str, Any]) -> None:
     uv = load_uv_assets(world["assets"], resolution=RES)
     bp, ref = uv.points, world["bp"]
+    assert uv.layout == "freecloth" and uv.faces_path == world["assets"] / UV_FACES_FILE
     mask = np.load(world["assets"] / UV_MASK_FILE)
     assert len(bp) == int((mask >= 0).sum()) == len(ref)
     assert bp.face.dtype == np.int32 and bp.bary.dtype == np.float32 and bp.pixel.dtype == np.int32
@@ -240,31 +247,40 @@ def test_uv_assets_errors(world: dict[str, Any], tmp_path: Path) -> None:
         return d
 
     with pytest.raises(FreeclothError) as e:
-        load_uv_assets(copy_with(**{UV_BARY_FILE: np.zeros((RES * RES - 1, 3), np.float32)}))
+        load_uv_assets(copy_with(**{UV_BARY_FILE: np.zeros((RES * RES - 1, 3), np.float32)}), RES)
     msg = _one_line(e)
     assert UV_BARY_FILE in msg and f"({RES * RES}, 3)" in msg
     with pytest.raises(FreeclothError) as e:
-        load_uv_assets(copy_with(**{UV_MASK_FILE: np.zeros((RES, RES), np.float32)}))
+        load_uv_assets(copy_with(**{UV_MASK_FILE: np.zeros((RES, RES), np.float32)}), RES)
     assert UV_MASK_FILE in _one_line(e) and "(256, 256)" in str(e.value)
     with pytest.raises(FreeclothError) as e:
-        load_uv_assets(copy_with(**{UV_FACES_FILE: np.zeros((10, 4), np.int64)}))
+        load_uv_assets(copy_with(**{UV_FACES_FILE: np.zeros((10, 4), np.int64)}), RES)
     assert UV_FACES_FILE in _one_line(e) and "(F, 3)" in str(e.value)
     bad_mask = np.load(src / UV_MASK_FILE)
     bad_mask[0, 0] = len(world["f"]) + 5
     with pytest.raises(FreeclothError) as e:
-        load_uv_assets(copy_with(**{UV_MASK_FILE: bad_mask}))
+        load_uv_assets(copy_with(**{UV_MASK_FILE: bad_mask}), RES)
     assert UV_MASK_FILE in _one_line(e) and "outside" in str(e.value)
+    # the file named for R = 64 holds a 128 raster: the shape names body.uv_resolution
+    d = copy_with()
+    m64, b64 = uv_file_names(64)
+    (d / UV_MASK_FILE).rename(d / m64)
+    (d / UV_BARY_FILE).rename(d / b64)
     with pytest.raises(FreeclothError) as e:
+        load_uv_assets(d, resolution=64)
+    assert "(64, 64)" in _one_line(e) and "uv_resolution" in str(e.value) and m64 in str(e.value)
+    with pytest.raises(FreeclothError) as e:  # no raster of that side: every path searched is named
         load_uv_assets(src, resolution=256)
-    assert "(256, 256)" in _one_line(e) and "uv_resolution" in str(e.value)
+    msg = _one_line(e)
+    assert str(src / "uv_masks" / uv_file_names(256)[0]) in msg and str(src / uv_file_names(256)[1]) in msg
     with pytest.raises(FreeclothError) as e:
         load_uv_assets(tmp_path / "nowhere")
     assert "nowhere" in _one_line(e)
     d = copy_with()
     (d / UV_FACES_FILE).unlink()
-    with pytest.raises(FreeclothError) as e:
-        load_uv_assets(d)
-    assert UV_FACES_FILE in _one_line(e) and "not found" in str(e.value)
+    with pytest.raises(FreeclothError) as e:  # FreeCloth's layout: the faces come from the model, which is needed
+        load_uv_assets(d, RES)
+    assert UV_FACES_FILE in _one_line(e) and "body.model_path" in str(e.value)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -276,7 +292,7 @@ def test_smplx_model_and_parts(world: dict[str, Any]) -> None:
     assert m.path.name == "SMPLX_NEUTRAL.npz"
     assert m.v_template.dtype == np.float32 and m.v_template.shape == world["v"].shape
     assert m.faces.dtype == np.int32 and m.weights.dtype == np.float32 and m.weights.shape == (len(world["v"]), 55)
-    assert m.parents is not None and m.parents[0] == -1 and m.parents[5] == 4
+    assert m.parents is not None and np.array_equal(m.parents, SMPLX_PARENTS) and m.parents[0] == -1
     assert m.corner_uvs is not None and m.corner_uvs.shape == (len(world["f"]), 3, 2)
     np.testing.assert_array_equal(m.dominant_joint(), world["j"])
     parts = m.vertex_parts()
@@ -355,7 +371,7 @@ def test_body_arrays(world: dict[str, Any]) -> None:
     # the model file's vt/ft are used as they are (they match the raster's orientation)
     np.testing.assert_allclose(arrays["corner_uvs"], world["uvs"], atol=1e-6)
     # without minimal_body_shape: v_template; axes kept when asked
-    uv = load_uv_assets(world["assets"])
+    uv = load_uv_assets(world["assets"], RES)
     m = load_smplx_model(world["model_dir"])
     raw = body_arrays_from_smplx(m, uv, to_freecloth_axes=False)
     np.testing.assert_allclose(raw["canonical_vertices"], world["v"], atol=1e-6)
@@ -451,7 +467,7 @@ def test_frame_arrays_exact_transforms(world: dict[str, Any]) -> None:
         assert out["scan_faces"].dtype == np.int32 and out["scan_face_label"].shape == (0,)
     # SMPL-X axes kept: the same exactness
     raw_body = body_arrays_from_smplx(
-        load_smplx_model(world["model_dir"]), load_uv_assets(world["assets"]), world["cano"], False
+        load_smplx_model(world["model_dir"]), load_uv_assets(world["assets"], RES), world["cano"], False
     )
     fr = load_resynth_frame(ref.path)
     out = resynth_frame_arrays(fr, raw_body["canonical_vertices"], parts, n, to_freecloth_axes=False)

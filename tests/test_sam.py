@@ -11,6 +11,7 @@ official export's bug (crop baked to a 683x1024 dummy).
 
 from __future__ import annotations
 
+import hashlib
 import time
 import warnings
 from pathlib import Path
@@ -20,20 +21,24 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from PIL import Image
 
 from pipeline.errors import FreeclothError
 from pipeline.stages.sam import (
-    PIXEL_MEAN,
-    PIXEL_STD,
     SamOnnx,
-    apply_coords,
     choose_prompts,
     correction_prompts,
-    postprocess_low_res,
-    resize_longest_side,
     run_prompt_rounds,
     sample_interior_points,
     segment_with_prompts,
+)
+from pipeline.stages.sam_contract import (
+    PIXEL_MEAN,
+    PIXEL_STD,
+    apply_coords,
+    postprocess_low_res,
+    resize_image,
+    resize_longest_side,
 )
 
 R_POS = 100.0  # radius of the tiny decoder's positive disc, in the 1024 frame
@@ -229,14 +234,34 @@ def test_preprocessing_matches_reference(sam: SamOnnx, h: int, w: int) -> None:
     t = F.interpolate(t, hw, mode="bilinear", align_corners=False, antialias=False).round().clamp(0, 255)
     ref = (t - torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1)) / torch.tensor(PIXEL_STD).view(1, 3, 1, 1)
     ref = F.pad(ref, (0, 1024 - hw[1], 0, 1024 - hw[0])).numpy()
-    one_level = 1.0 / PIXEL_STD.min() + 1e-5  # cv2's fixed-point uint8 bilinear may differ by one grey level
+    one_level = 1.0 / PIXEL_STD.min() + 1e-5  # PIL's fixed-point uint8 bilinear may differ by one grey level
     diff = np.abs(x - ref)[0, :, : hw[0], : hw[1]]
     assert diff.max() <= one_level
     assert (diff > 1e-5).mean() < 0.2
     assert not x[..., hw[0] :, :].any() and not x[..., :, hw[1] :].any()  # zero padding bottom/right
-    # exact normalisation of the pixels that were passed on
-    resized = cv2.resize(img, hw[::-1], interpolation=cv2.INTER_LINEAR)
+    # exact normalisation of the pixels that were passed on (SAM's ResizeLongestSide: a PIL bilinear resize)
+    resized = np.asarray(Image.fromarray(img).resize(hw[::-1], Image.Resampling.BILINEAR))
     np.testing.assert_array_equal(x[0, :, : hw[0], : hw[1]], ((resized - PIXEL_MEAN) / PIXEL_STD).transpose(2, 0, 1))
+
+
+@pytest.mark.parametrize(("h", "w"), [(2048, 1536), (1300, 2600)])  # renders above 1024 px: a downscale
+def test_downscale_matches_sams_antialiased_resize(h: int, w: int) -> None:
+    """SAM resizes with PIL bilinear (antialiased when downscaling); OpenCV's INTER_LINEAR samples 4 pixels only."""
+    img = _image(h, w, seed=4)
+    rng = np.random.default_rng(5)  # fine detail (a checkerboard + noise) is where aliasing shows
+    img[::2, ::2] = rng.integers(0, 256, img[::2, ::2].shape, dtype=np.uint8)
+    hw = resize_longest_side(h, w)
+    got = resize_image(img).astype(np.int16)
+    assert got.shape == (*hw, 3)
+    pil = np.asarray(Image.fromarray(img).resize(hw[::-1], Image.Resampling.BILINEAR)).astype(np.int16)
+    np.testing.assert_array_equal(got, pil)
+    # independent reference: torch's antialiased bilinear (the triangle filter widened by the scale, as PIL's)
+    t = torch.from_numpy(img).permute(2, 0, 1)[None].float()
+    ref = F.interpolate(t, hw, mode="bilinear", align_corners=False, antialias=True).round().clamp(0, 255)
+    ref = ref[0].permute(1, 2, 0).numpy().astype(np.int16)
+    assert np.abs(got - ref).max() <= 1
+    alias = cv2.resize(img, hw[::-1], interpolation=cv2.INTER_LINEAR).astype(np.int16)
+    assert np.abs(alias - ref).max() > 20  # what the OpenCV resize gave: far off SAM's input
 
 
 def test_both_encoder_contracts_give_the_same_embedding(models: dict[str, Path]) -> None:
@@ -513,3 +538,66 @@ def test_sam_backend_through_the_dag_and_cli(models: dict[str, Path], demo_pipel
     r = subprocess.run([sys.executable, str(root / "cli.py"), *args, *bad], capture_output=True, text=True, env=env)
     assert r.returncode == 1 and "nope.onnx: file not found (--sam-encoder)" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_segment_key_is_the_files_content_not_their_path(models: dict[str, Path], tmp_path: Path) -> None:
+    """The same ONNX files elsewhere plan the same segment key; different bytes a different one; paths stay out of
+    the key (and of the manifest's params) but reach the stage."""
+    import shutil
+
+    from pipeline.dag import PIPELINE, segment_params
+    from pipeline.subject import find_subject, resolve_segment
+
+    elsewhere = tmp_path / "moved"
+    elsewhere.mkdir()
+    enc, dec = shutil.copy(models["enc_x"], elsewhere / "e.onnx"), shutil.copy(models["dec"], elsewhere / "d.onnx")
+    base = find_subject("demo-skirt")
+
+    def key(e: Path, d: Path) -> str:
+        planned = {p.stage.name: p.key for p in PIPELINE.plan(resolve_segment(base, "sam", e, d), ["segment"])}
+        return planned["segment"]
+
+    assert key(models["enc_x"], models["dec"]) == key(Path(enc), Path(dec))
+    assert key(models["enc_pre"], models["dec"]) != key(models["enc_x"], models["dec"])
+    params = segment_params(resolve_segment(base, "sam", Path(enc), Path(dec)))
+    assert params.sam_encoder == str(enc)  # the stage still knows where to read them
+    dump = params.model_dump(mode="json")
+    assert dump["sam_encoder"] is None and dump["sam_decoder"] is None
+    assert dump["sam_encoder_sha256"] == hashlib.sha256(Path(enc).read_bytes()).hexdigest()
+
+
+def test_damaged_onnx_files_fail_in_one_line_and_print_nothing(tmp_path: Path, capsys) -> None:
+    """Found by the fuzzer: a damaged model whose names are not UTF-8 raised a bare UnicodeDecodeError, and one that
+    fails inside session creation made onnxruntime print its 'EP Error' banner (4 lines) on stdout."""
+    import contextlib
+    import io
+
+    import onnxruntime as ort
+    from test_fuzz_readers import _valid_decoder, _valid_encoder
+
+    enc = tmp_path / "enc.onnx"
+    enc.write_bytes(_valid_encoder())
+    bad_name = tmp_path / "bad_name.onnx"
+    bad_name.write_bytes(_valid_encoder().replace(b"image_embeddings", b"image_embedding\xd6"))
+    with pytest.raises(FreeclothError) as e:
+        SamOnnx(bad_name, enc)
+    _assert_one_line_error(e, bad_name, "encoder", "not a loadable ONNX model")
+    raw = _valid_decoder()
+    banner = None
+    for i in range(len(raw)):  # the first flip that makes onnxruntime print its banner
+        b = bytearray(raw)
+        b[i] ^= 0xA5
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.suppress(Exception):
+            ort.InferenceSession(bytes(b), providers=["CPUExecutionProvider"])
+        if "EP Error" in out.getvalue():
+            banner = bytes(b)
+            break
+    assert banner is not None
+    dec = tmp_path / "dec.onnx"
+    dec.write_bytes(banner)
+    capsys.readouterr()
+    with pytest.raises(FreeclothError) as e:
+        SamOnnx(enc, dec)
+    _assert_one_line_error(e, dec, "decoder")
+    assert capsys.readouterr().out == ""

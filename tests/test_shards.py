@@ -158,3 +158,146 @@ def test_frame_cache_is_bounded_lru(shard_root: Path) -> None:
     r.read(2)  # over budget: frame 0 (least recently used) is evicted
     assert 0 not in r._cache and set(r._cache) == {1, 2}
     np.testing.assert_array_equal(r.read(0)["scan_xyz"], a["scan_xyz"])
+
+
+# ------------------------------------------------------------------------------------------ integrity (issue 13)
+def _read_all(root: Path, columns: dict | None = None) -> list[dict]:
+    r = ShardReader(root, "train", columns)
+    return [r.read(i) for i in range(len(r))]
+
+
+def _same(a: list[dict], b: list[dict]) -> bool:
+    if len(a) != len(b):
+        return False
+    pairs = [(np.asarray(x[k]), np.asarray(y[k])) for x, y in zip(a, b, strict=True) for k in y]
+    return all(np.array_equal(u, v) and u.dtype == v.dtype for u, v in pairs)
+
+
+def _flip_outcomes(root: Path, rel: str, positions, width: int, columns: dict | None = None) -> dict[str, int]:
+    """Flip `width` bytes at each position of root/rel (restored after each); read every frame back."""
+    ref, p = _read_all(root, columns), root / rel
+    orig = p.read_bytes()
+    out = {"error": 0, "same": 0, "silent": 0}
+    try:
+        for pos in positions:
+            b = bytearray(orig)
+            b[pos : pos + width] = bytes(x ^ 0xFF for x in b[pos : pos + width])
+            p.write_bytes(bytes(b))
+            try:
+                got = _read_all(root, columns)
+            except ArtifactError as e:
+                msg = str(e)
+                assert "\n" not in msg and p.name in msg, msg
+                out["error"] += 1
+                continue
+            out["same" if _same(got, ref) else "silent"] += 1
+    finally:
+        p.write_bytes(orig)
+    return out
+
+
+@pytest.mark.parametrize("rel", ["train/scan-001.parquet", "train/body-000.parquet", "train/frames.parquet"])
+def test_random_byte_flips_never_read_back_silently(shard_root: Path, tmp_path: Path, rel: str) -> None:
+    """The issue's test: 16 bytes flipped at 30 random positions. Before page checksums + column CRCs, 24 of 30 scan
+    flips came back as different data with no error (and frames.parquet flips as bare thrift OSErrors)."""
+    root = tmp_path / "c"
+    shutil.copytree(shard_root, root)
+    size = (root / rel).stat().st_size
+    positions = np.random.default_rng(13).integers(0, size - 16, 30)
+    out = _flip_outcomes(root, rel, positions, 16)
+    assert out["silent"] == 0 and out["error"] >= 25, out
+
+
+def test_footer_byte_flips_never_read_back_silently(shard_root: Path, tmp_path: Path) -> None:
+    """Page checksums do not cover the footer: a flipped type, offset or column name there must still be caught (by
+    the per-row-group column CRCs) or leave the data unchanged."""
+    root = tmp_path / "c"
+    shutil.copytree(shard_root, root)
+    p = root / "train" / "scan-001.parquet"
+    data = p.read_bytes()
+    footer = int.from_bytes(data[-8:-4], "little")
+    positions = range(len(data) - 8 - footer, len(data) - 8, 7)
+    out = _flip_outcomes(root, "train/scan-001.parquet", positions, 1, {"scan": ("xyz", "normal", "label")})
+    assert out["silent"] == 0 and out["error"] > 0, out
+
+
+def test_truncated_frames_index_is_named(shard_root: Path, tmp_path: Path) -> None:
+    root = tmp_path / "c"
+    shutil.copytree(shard_root, root)
+    p = root / "train" / "frames.parquet"
+    for cut in (8, p.stat().st_size // 2, p.stat().st_size - 9):
+        p.write_bytes((shard_root / "train" / "frames.parquet").read_bytes()[:cut])
+        with pytest.raises(ArtifactError, match=r"frames\.parquet: ") as e:
+            ShardReader(root, "train")
+        assert "\n" not in str(e.value)
+
+
+def test_verify_catches_every_flip_of_a_shards_artifact(tmp_path: Path) -> None:
+    """`inspect --verify` (engine.verify) re-hashes the files: every flip of a shard is reported."""
+    from pydantic import BaseModel
+
+    from pipeline.engine.cache import Cache, Pipeline, Stage, verify
+
+    class P(BaseModel):
+        n: int = 3
+
+    def run(ctx) -> dict:
+        recs = [{"id": i, "sequence": "walk"} for i in range(ctx.params.n)]
+        return {"rows": write_split(ctx.out_dir, "train", "s", recs, lambda r: fake_frame(r["id"]), 2)}
+
+    class S:
+        id = "s"
+
+    art = Pipeline([Stage("shards", "1", (), lambda s: P(), run)]).run(S(), Cache(tmp_path), ["shards"])["shards"]
+    art = art.artifact
+    assert verify(art) == []
+    p = art.path / "train" / "scan-000.parquet"
+    orig = p.read_bytes()
+    for pos in np.random.default_rng(0).integers(0, len(orig) - 16, 30):
+        b = bytearray(orig)
+        b[pos : pos + 16] = bytes(x ^ 0xFF for x in b[pos : pos + 16])
+        p.write_bytes(bytes(b))
+        assert [q for q in verify(art) if "scan-000.parquet: content changed" in q]
+    p.write_bytes(orig)
+    assert verify(art) == []
+
+
+def test_worker_errors_reach_the_cli_as_one_line(shard_root: Path, tmp_path: Path) -> None:
+    """An ArtifactError raised in a DataLoader worker arrives re-wrapped with the worker's traceback in its message;
+    the CLI prints only the original line."""
+    from cli import error_line
+
+    root = tmp_path / "c"
+    shutil.copytree(shard_root, root)
+    p = root / "train" / "scan-000.parquet"
+    b = bytearray(p.read_bytes())
+    b[200:216] = bytes(x ^ 0xFF for x in b[200:216])  # inside the first data page
+    p.write_bytes(bytes(b))
+    dl = DataLoader(FrameDataset(root, "train"), batch_size=1, num_workers=1, collate_fn=collate)
+    with pytest.raises(ArtifactError) as e:
+        list(dl)
+    assert "Original Traceback" in str(e.value)  # what torch hands back
+    line = error_line(e.value)
+    assert "\n" not in line and line.startswith(str(p)) and "Traceback" not in line
+
+
+def test_train_columns_names_a_corrupt_subject_file(shard_root: Path, tmp_path: Path) -> None:
+    from model.train.data import train_columns
+
+    root = tmp_path / "c"
+    shutil.copytree(shard_root, root)
+    (root / "subject.npz").write_bytes(b"PK\x03\x04 not really")
+    with pytest.raises(ArtifactError, match=r"subject\.npz: unreadable npz"):
+        train_columns(root)
+
+
+def test_a_valid_shard_of_other_frames_is_caught(shard_root: Path, tmp_path: Path) -> None:
+    """Intact pages and footer, wrong content (a stale or misplaced file: shard 0 copied over shard 1, same row-group
+    count): only the per-frame column CRCs of frames.parquet can tell, and they do."""
+    root = tmp_path / "c"
+    shutil.copytree(shard_root, root)
+    shutil.copyfile(root / "train" / "scan-000.parquet", root / "train" / "scan-001.parquet")
+    r = ShardReader(root, "train")
+    r.read(0)  # shard 0 itself is fine
+    with pytest.raises(ArtifactError, match=r"scan-001\.parquet: row group 0: column 'xyz': checksum mismatch"):
+        r.read(3)

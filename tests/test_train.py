@@ -16,18 +16,11 @@ from test_freecloth_model import session_synthetic_shards
 
 from commands.train import make_config, train_command
 from model.net.config import ModelConfig, parameter_counts
+from model.train.checkpoints import CHECKPOINT, load_checkpoint, load_model
+from model.train.config import TrainConfig
 from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
-from model.train.loop import (
-    CHECKPOINT,
-    METRICS,
-    TrainConfig,
-    epoch_batches,
-    epoch_order,
-    load_checkpoint,
-    load_model,
-    step_flips,
-    train,
-)
+from model.train.loop import METRICS, train
+from model.train.schedule import epoch_batches, epoch_order, step_flips
 from pipeline.engine.io import read_json, write_json
 from pipeline.errors import FreeclothError
 
@@ -178,13 +171,8 @@ def test_tiny_preset_lowers_the_loss_on_cpu(shards: Path, tmp_path: Path) -> Non
     cfg = TrainConfig.from_preset("tiny").with_overrides({"device": "cpu"})
     res = train(cfg, shards, tmp_path / "tiny")
     first, last = res.epoch_losses[0], res.epoch_losses[-1]
-    print(
-        f"\ntiny: {res.step} steps in {res.seconds:.1f} s; epoch mean loss "
-        + " ".join(f"{x:.2f}" for x in res.epoch_losses)
-        + f"; drop {1 - last / first:.0%}"
-    )
-    assert res.seconds < 120
-    assert last <= 0.7 * first
+    assert len(res.epoch_losses) == cfg.epochs and all(np.isfinite(res.epoch_losses))
+    assert last <= 0.7 * first  # step time lives in benchmarks/train_step.py, not in a test
 
 
 # ---------------------------------------------------------------------------------------------------- command
@@ -226,7 +214,7 @@ def test_dry_run_reports_parameter_counts(small_shards: Path, tmp_path: Path) ->
     cols = list(report)
     assert cols[0].startswith("tiny @ subject") and "SMPL-X" in cols[1] and "anny" in cols[2]
     smplx, anny = report[cols[1]], report[cols[2]]
-    paper = parameter_counts(ModelConfig.paper())
+    paper = parameter_counts(ModelConfig.official())
     assert smplx["networks"] == paper["total"]
     assert abs(smplx["networks"] / 10.83e6 - 1) <= 0.10 and abs(smplx["total"] / 10.83e6 - 1) <= 0.10
     assert anny["garment_codes"] == 13348 * 64 + 64 and anny["networks"] == smplx["networks"]

@@ -43,6 +43,7 @@ __all__ = [
     "InceptionFID",
     "chamfer_distance",
     "chamfer_terms",
+    "cloud_metrics",
     "feature_statistics",
     "fid_from_features",
     "fps_reduce",
@@ -137,6 +138,34 @@ def normal_consistency(
     if reduction == "sum":
         return float(np.mean(l1))
     raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+
+
+def cloud_metrics(
+    pred_points: ArrayLike, pred_normals: ArrayLike, gt_points: ArrayLike, gt_normals: ArrayLike, workers: int = 2
+) -> dict[str, float]:
+    """Every point-cloud term of both protocols (`model.eval.protocols`) from one nearest-neighbour query each way.
+
+    pred_points, pred_normals: (N, 3); gt_points, gt_normals: (M, 3) (unit normals). Returns, in m² / unitless:
+    m2s_point = mean_i ‖x_i − x̂_nn(i)‖² (the paper's pred → GT), m2s_plane = mean_i ((x̂_nn(i) − x_i) · n̂_nn(i))²
+    (the official point-to-plane pred → GT, after POP), s2m = mean_j min_i ‖x_i − x̂_j‖² (GT → pred, both),
+    nml_mean = mean_i ‖n_i − n̂_nn(i)‖₁ / 3 (official), nml_sum = mean_i ‖n_i − n̂_nn(i)‖₁ (the paper's Eq.).
+    """
+    pp, pn, gp, gn = _np(pred_points), _np(pred_normals), _np(gt_points), _np(gt_normals)
+    _check_cloud("pred_points", pp)
+    _check_cloud("gt_points", gp)
+    if pn.shape != pp.shape or gn.shape != gp.shape:
+        raise ValueError(f"normals must match their points: pred {pn.shape} vs {pp.shape}, gt {gn.shape} vs {gp.shape}")
+    d_pg, idx = _nearest(pp, gp, workers)
+    d_gp, _ = _nearest(gp, pp, workers)
+    plane = np.einsum("ij,ij->i", gp[idx] - pp, gn[idx])
+    l1 = np.abs(pn - gn[idx]).sum(axis=1)
+    return {
+        "m2s_point": float(np.mean(d_pg**2)),
+        "m2s_plane": float(np.mean(plane**2)),
+        "s2m": float(np.mean(d_gp**2)),
+        "nml_mean": float(np.mean(l1) / 3.0),
+        "nml_sum": float(np.mean(l1)),
+    }
 
 
 def fps_reduce(

@@ -1,8 +1,13 @@
-"""Model configuration: frozen dataclasses with the official FreeCloth sizes (`paper`) and a CPU-test preset (`tiny`).
+"""Model configuration: frozen dataclasses, the presets `official`, `paper`, `ours` and `tiny` (CPU tests).
 
-The `paper` preset reproduces the official implementation's module sizes; at SMPL-X sizes its four modules (local pose
-encoder, pose decoder, part-aware pose encoder, generator) total 10,826,644 parameters, the paper's 10.83 M (garment
-codes excluded: they add `n_vertices * code_dim + code_dim`, 670,464 for SMPL-X's 10,475 vertices).
+`official` is the released FreeCloth code (AlvinYH/FreeCloth, config/config.yaml + lib/): at SMPL-X sizes its four
+modules (local pose encoder, pose decoder, part-aware pose encoder, generator) total 10,826,644 parameters, the
+paper's 10.83 M (garment codes excluded: they add `n_vertices * code_dim + code_dim`, 670,464 for SMPL-X's 10,475
+vertices). `paper` is the paper's text where it says something: local pose codes of M_p = 256 channels (the official
+code uses 128, and its parameter count is the one the paper's table reports) and unclothed points replicated; where
+the text is silent it takes the official value. `ours` keeps the official sizes with the options this project
+chooses (mirror + left/right swap on flips, interpolated vertex normals, the body artifact's point normals). `tiny`
+has small widths with the `ours` options. The per-item differences are in `PRESET_ITEMS` (one row per option).
 """
 
 from __future__ import annotations
@@ -10,11 +15,24 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from pipeline.errors import FreeclothError
 
 SMPLX_N_VERTICES = 10475
+
+FlipMode = Literal["posed-x", "mirror-swap"]
+NormalSource = Literal["face", "vertex"]
+BodyNormals = Literal["artifact", "face"]
+UnclothedNormals = Literal["predicted", "body"]
+ConditionSampling = Literal["pool", "first", "uv"]
+OPTION_VALUES: dict[str, tuple[str, ...]] = {
+    "flip": ("posed-x", "mirror-swap"),
+    "condition_normals": ("face", "vertex"),
+    "body_normals": ("artifact", "face"),
+    "unclothed_normals": ("predicted", "body"),
+    "condition_sampling": ("pool", "first", "uv"),
+}
 
 
 @dataclass(frozen=True)
@@ -118,10 +136,27 @@ class GeneratorConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """All module sizes of the FreeCloth model. Build with `ModelConfig.paper()`, `ModelConfig.tiny()` or
-    `model_config(name)`; `validate()` checks that the modules fit together."""
+    """All module sizes and options of the FreeCloth model. Build with a preset (`ModelConfig.official()`, `paper()`,
+    `ours()`, `tiny()`) or `model_config(name)`; `validate()` checks that the modules fit together.
 
-    name: str = "paper"
+    Options (see `model.net.freecloth` for what each does):
+    flip: the flip augmentation. "posed-x" (official): negate x of the condition's posed xyz and posed normals only,
+      generate, negate x of the output; "mirror-swap" (ours): mirror canonical and posed xyz and normals and swap the
+      left/right parts, so a flipped frame is a plausible frame of the mirrored person.
+    condition_normals: posed normals of the generator's condition points: "face" (official: the posed triangle's
+      normal) or "vertex" (ours: interpolated area-weighted vertex normals).
+    body_normals: canonical normals of the body points (the decoder input, the unclothed normals): "face" (official:
+      each point's canonical triangle normal, computed by the model) or "artifact" (the shards' bp_normal, i.e. the
+      manifest's body.normals: vertex normals for demo subjects, face normals for ReSynth).
+    unclothed_normals: "predicted" (official: the decoder also runs on unclothed points, their residual is zeroed
+      and their normal predicted) or "body" (paper's "replicate": the posed body normal).
+    condition_sampling: the generator's condition points per part: "pool" (one of the shards' pre-sampled
+      area-uniform sets per item, with their grouping pre-computed: the official per-item resampling at fixed-topology
+      cost; evaluation uses set 0), "first" (set 0 always) or "uv" (the legacy fixed index set drawn from the UV body
+      points with replacement).
+    """
+
+    name: str = "official"
     local_encoder: LocalEncoderConfig = field(default_factory=LocalEncoderConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     part_encoder: PartEncoderConfig = field(default_factory=PartEncoderConfig)
@@ -129,15 +164,43 @@ class ModelConfig:
     code_dim: int = 64
     code_init_std: float = 0.01
     residual_scale: float = 0.01
+    flip: str = "posed-x"
+    condition_normals: str = "face"
+    body_normals: str = "face"
+    unclothed_normals: str = "predicted"
+    condition_sampling: str = "pool"
 
     @classmethod
-    def paper(cls) -> ModelConfig:
-        """The official sizes (REFERENCE §1): N_g = 8 × 32 × 64 = 16,384 (skirts); use grid (64, 64) for dresses."""
+    def official(cls) -> ModelConfig:
+        """The released code (REFERENCE §1): N_g = 8 × 32 × 64 = 16,384 (skirts); grid (64, 64) for long dresses."""
         return cls().validate()
 
     @classmethod
+    def paper(cls) -> ModelConfig:
+        """The paper's text: M_p = 256 local pose-code channels (the last FP layer widened to 256, the decoder input
+        to 390), unclothed points replicated; everything the text does not state as in `official`."""
+        local = LocalEncoderConfig(fp_mlps=((256, 256), (256, 256), (256, 128), (128, 128, 256)))
+        return cls(
+            name="paper",
+            local_encoder=local,
+            decoder=DecoderConfig(pose_dim=local.out_dim),
+            unclothed_normals="body",
+        ).validate()
+
+    @classmethod
+    def ours(cls) -> ModelConfig:
+        """The official sizes with this project's options (see `PRESET_ITEMS`)."""
+        return cls(
+            name="ours",
+            flip="mirror-swap",
+            condition_normals="vertex",
+            body_normals="artifact",
+            unclothed_normals="body",
+        ).validate()
+
+    @classmethod
     def tiny(cls) -> ModelConfig:
-        """Small widths and point counts for CPU tests (a training step well under a second)."""
+        """Small widths and point counts for CPU tests (a training step well under a second); the `ours` options."""
         code_dim = 8
         local = LocalEncoderConfig(
             sa=(SALayerSpec(64, 0.25, 8, (16, 16, 32)), SALayerSpec(16, 0.5, 8, (32, 32, 64))),
@@ -151,9 +214,27 @@ class ModelConfig:
         )
         gen = GeneratorConfig(grid=(4, 8), style_dim=part.style_dim, bottleneck=64, mlp_hidden=64, se_reduction=4)
         dec = DecoderConfig(pose_dim=local.out_dim, code_dim=code_dim, hidden=32)
+        ours = cls.ours()
         return cls(
-            name="tiny", local_encoder=local, decoder=dec, part_encoder=part, generator=gen, code_dim=code_dim
+            name="tiny",
+            local_encoder=local,
+            decoder=dec,
+            part_encoder=part,
+            generator=gen,
+            code_dim=code_dim,
+            **{k: getattr(ours, k) for k in OPTION_VALUES},
         ).validate()
+
+    def with_generated_points(self, n_generated: int) -> ModelConfig:
+        """A copy whose generator makes `n_generated` points: grid (n / (K · 64), 64) for K primitives, e.g. 16,384 →
+        (32, 64) and 32,768 → (64, 64) (the paper's skirt / long-dress counts); `FreeclothError` when not divisible."""
+        k = self.generator.n_primitives
+        if n_generated <= 0 or n_generated % (k * 64):
+            raise FreeclothError(
+                f"model config '{self.name}': generated points {n_generated} is not a multiple of "
+                f"{k} primitives × 64 grid columns"
+            )
+        return self.replace(generator=dataclasses.replace(self.generator, grid=(n_generated // (k * 64), 64)))
 
     def validate(self) -> ModelConfig:
         """Raise `FreeclothError` naming the field when the modules do not fit together; return self."""
@@ -181,6 +262,9 @@ class ModelConfig:
                 problems.append(f"{enc_name}.sa: npoint must be positive and non-increasing, got {npoints}")
         if min(self.generator.grid) < 2:
             problems.append(f"generator.grid: need at least 2 × 2, got {self.generator.grid}")
+        for key, allowed in OPTION_VALUES.items():
+            if getattr(self, key) not in allowed:
+                problems.append(f"{key}: {getattr(self, key)!r} is not one of {', '.join(allowed)}")
         if problems:
             raise FreeclothError(f"model config '{self.name}': " + "; ".join(problems))
         return self
@@ -228,11 +312,16 @@ class ModelConfig:
         return cls(**kwargs).validate()
 
 
-PRESETS = {"paper": ModelConfig.paper, "tiny": ModelConfig.tiny}
+PRESETS = {
+    "official": ModelConfig.official,
+    "paper": ModelConfig.paper,
+    "ours": ModelConfig.ours,
+    "tiny": ModelConfig.tiny,
+}
 
 
 def model_config(name: str) -> ModelConfig:
-    """The named preset (`paper` or `tiny`); an unknown name raises `FreeclothError`."""
+    """The named preset (`official`, `paper`, `ours` or `tiny`); an unknown name raises `FreeclothError`."""
     if name not in PRESETS:
         raise FreeclothError(f"model config: unknown preset '{name}' (known: {', '.join(sorted(PRESETS))})")
     return PRESETS[name]()

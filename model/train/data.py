@@ -8,6 +8,7 @@ to pickle into DataLoader workers (``num_workers > 0``).
 from __future__ import annotations
 
 import os
+import zipfile
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -21,7 +22,7 @@ from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
 from pipeline.engine.io import load_npz
 from pipeline.errors import ArtifactError
-from pipeline.readers import check_schema
+from pipeline.readers import check_schema, open_shard, read_frames_index, read_row_group, values_of
 
 # Everything a shard holds; TRAIN_COLUMNS is what the model needs per frame (body-point transforms and positions are
 # barycentric blends of the vertex ones, computed on the training device instead of read).
@@ -39,11 +40,12 @@ WIDTHS = {"xyz": (3,), "normal": (3,), "transform": (3, 4)}
 
 def _column_numpy(col: pa.ChunkedArray, name: str) -> np.ndarray:
     """A column of one row group as numpy, zero-copy where the column has a single chunk."""
-    arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
-    if name in WIDTHS:
-        flat = arr.flatten().to_numpy(zero_copy_only=True)
-        return flat.reshape(-1, *WIDTHS[name])
-    return arr.to_numpy(zero_copy_only=True)
+    return _shaped(values_of(col), name)
+
+
+def _shaped(flat: np.ndarray, name: str) -> np.ndarray:
+    """Flat column values -> (R, *WIDTHS[name]) for vector columns, else as they are."""
+    return flat.reshape(-1, *WIDTHS[name]) if name in WIDTHS else flat
 
 
 class ShardReader:
@@ -51,6 +53,8 @@ class ShardReader:
 
     read(i) -> dict: frame (), pose (P,), body_xyz (N,3), body_normal (N,3), body_transform (N,3,4),
     body_gt_label (N,), verts_xyz (V,3), verts_transform (V,3,4), scan_xyz (S,3), scan_normal (S,3), scan_label (S,).
+    Every read is verified (page checksums, then each column against its CRC-32 in frames.parquet): a corrupt shard
+    is an ArtifactError naming the file, row group and column, never different data.
     """
 
     def __init__(
@@ -69,9 +73,9 @@ class ShardReader:
         if bad:
             raise ValueError(f"unknown shard column(s): {', '.join(bad)}")
         self.tables = tuple(self.columns)
-        fp = self.root / split / "frames.parquet"
-        check_schema(fp, "frames")
-        ft = pq.read_table(fp)
+        ft = read_frames_index(self.root / split / "frames.parquet", self.tables)
+        # CRC-32 per (table, column) and frame, checked on every read
+        self.crcs = {(t, c): ft[f"crc_{t}_{c}"].to_numpy() for t, cs in self.columns.items() for c in cs}
         self.frame_ids = ft["frame"].to_numpy()
         self.sequences = ft["sequence"].to_pylist()
         self.poses = ft["pose"].combine_chunks().flatten().to_numpy().reshape(len(ft), -1)
@@ -104,7 +108,7 @@ class ShardReader:
             self._cache, self._cached_bytes = OrderedDict(), 0
         key = (table, shard)
         if key not in self._files:
-            self._files[key] = pq.ParquetFile(self._path(table, shard), memory_map=True)
+            self._files[key] = open_shard(self._path(table, shard), table)
         return self._files[key]
 
     def __len__(self) -> int:
@@ -129,13 +133,11 @@ class ShardReader:
         if self.bones is not None:
             out["bones"] = self.bones[i]
         for t in self.tables:
-            path = self._path(t, k)
-            try:
-                tab = self._file(t, k).read_row_group(g, columns=list(self.columns[t]))
-            except (OSError, pa.ArrowInvalid) as e:
-                raise ArtifactError(f"{path}: unreadable row group {g} ({e})") from None
-            for c in self.columns[t]:
-                out[f"{t}_{c}"] = _column_numpy(tab[c], c)
+            cols = self.columns[t]
+            crcs = {c: int(self.crcs[(t, c)][i]) for c in cols}
+            flat = read_row_group(self._file(t, k), self._path(t, k), g, t, cols, crcs)
+            for c in cols:
+                out[f"{t}_{c}"] = _shaped(flat[c], c)
         return out
 
     def __getstate__(self) -> dict[str, Any]:
@@ -215,9 +217,14 @@ def train_columns(root: Path | str, split: str = "train") -> dict[str, tuple[str
     """The columns training reads: the scan only when the shards carry bones and skinning weights, else also the
     per-vertex table."""
     root = Path(root)
-    names = pq.read_schema(root / split / "frames.parquet").names
-    with np.load(root / "subject.npz") as z:
-        has_skin = "skin_indices" in z.files and "skin_weights" in z.files
+    names = check_schema(root / split / "frames.parquet", "frames").schema.to_arrow_schema().names
+    try:
+        with np.load(root / "subject.npz", allow_pickle=False) as z:
+            has_skin = "skin_indices" in z.files and "skin_weights" in z.files
+    except FileNotFoundError:
+        raise ArtifactError(f"{root / 'subject.npz'}: file missing") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise ArtifactError(f"{root / 'subject.npz'}: unreadable npz ({e})") from None
     return dict(TRAIN_COLUMNS_BONES if "bones" in names and has_skin else TRAIN_COLUMNS)
 
 
@@ -234,9 +241,9 @@ def skin_vertices(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Linear blend skinning on any device: per-vertex transforms and posed vertices from bone transforms.
 
-    bones: (B, J, 3, 4); weights: (V, J) dense (`dense_skin_weights`; one matmul beats a (B, V, K, 3, 4) gather
-    ~10x on CPU); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4), T_i = sum_j w_ij bones_j,
-    x_i = T_i [c_i, 1].
+    bones: (B, J, 3, 4); weights: (V, J) dense (`dense_skin_weights`: one matmul, cheaper on CPU than gathering
+    (B, V, K, 3, 4) bone transforms); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4),
+    T_i = sum_j w_ij bones_j, x_i = T_i [c_i, 1].
     """
     b, j = bones.shape[:2]
     t = (weights @ bones.reshape(b, j, 12)).reshape(b, -1, 3, 4)

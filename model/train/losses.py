@@ -1,27 +1,43 @@
-"""FreeCloth training losses and their weights.
+"""FreeCloth training losses and their weights, in the two forms the presets pin (`model.train.config.LossConfig`).
 
-Reductions follow the official implementation, whose weights (REFERENCE §1) are calibrated to them:
-- Chamfer: model-to-scan is point-to-plane — for each predicted point, the squared distance along the normal of its
-  nearest GT point — averaged over predicted points; scan-to-model is the squared distance from each GT point to its
-  nearest predicted point, averaged over GT points; summed, then averaged over the batch.
-- Normal: L1 between each predicted normal and the normal of its nearest GT point, averaged over points *and* the 3
-  components (the paper's per-point L1 norm / 3); optionally bidirectional (official config), averaging both ways.
-- Residual: mean of the squared residual components (paper's mean squared norm / 3).
-- Code: mean square of the local codes + mean square of the global code.
-- Collision: Σ relu(eps − sdf) over generated points, divided by the batch size (sdf < 0 inside the body).
+Official = the released code (lib/freecloth_model.py, lib/model/losses.py), paper = the paper's equations:
+- Chamfer: scan-to-model is the squared distance from each GT point to its nearest predicted point, averaged over GT
+  points; model-to-scan is, per predicted point, the squared distance along the normal of its nearest GT point
+  ("plane", official, after POP) or the squared distance to it ("point", the paper's Eq. L_cd), averaged over
+  predicted points; summed, then averaged over the batch.
+- Normal: L1 between each predicted normal and the normal of its nearest GT point, averaged over the points and the
+  3 components ("mean", official) or the per-point L1 norm averaged over points ("sum", the paper's ‖·‖₁);
+  bidirectional (official config) averages it with the GT → prediction term.
+- Residual: official — mean over the unclothed + deformed points and the 3 components of the posed displacement
+  R_i r_c (zero on unclothed points; the generated region is not in the mean); paper — mean over the deformed points
+  of ‖r_c‖² (canonical).
+- Code: official — mean(local codes²) + mean(global code²) (over components); paper — mean over the deformed points
+  of ‖z_i^g‖² (the barycentrically interpolated local code) + ‖h^g‖².
+- Collision (generated points, sdf < 0 inside the body): official — Σ over the points deeper than `threshold` inside
+  of −sdf, divided by the batch size; paper — mean over B · N_g of max(ε − sdf, 0) with ε = `threshold` (the paper
+  does not state ε; the official threshold is used).
+
+`compute_losses` gathers the unweighted terms of one training step from a model output; `LossWeights.total` weighs
+them (`WEIGHTED_TERMS`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from torch import Tensor
 
 from model.net import ops
 
+if TYPE_CHECKING:  # model.train.config imports LossWeights from here
+    from model.net.freecloth import FreeCloth, FreeClothOutput
+    from model.train.config import LossConfig
+
 SDFFunction = Callable[[Tensor], Tensor]
+Form = Literal["official", "paper"]
 
 
 @dataclass(frozen=True)
@@ -82,6 +98,12 @@ class ReconstructionLosses:
         return self.normal.mean()
 
 
+def point_sqdist(pred_xyz: Tensor, gt_xyz: Tensor, idx: Tensor) -> Tensor:
+    """Squared distance of each predicted point to its matched GT point: pred (B, N, 3), gt (B, M, 3), idx (B, N)
+    → (B, N)."""
+    return (ops.gather_points(gt_xyz, idx) - pred_xyz).square().sum(-1)
+
+
 def point_to_plane_sqdist(pred_xyz: Tensor, gt_xyz: Tensor, gt_normals: Tensor, idx: Tensor) -> Tensor:
     """Squared distance of each predicted point to the tangent plane of its matched GT point.
 
@@ -91,12 +113,20 @@ def point_to_plane_sqdist(pred_xyz: Tensor, gt_xyz: Tensor, gt_normals: Tensor, 
     return (diff * ops.gather_points(gt_normals, idx)).sum(-1).square()
 
 
-def normal_l1(pred_normals: Tensor, target_normals: Tensor, idx: Tensor) -> Tensor:
-    """Mean L1 (over points and components) between predicted normals and the matched target normals.
+def normal_l1(
+    pred_normals: Tensor, target_normals: Tensor, idx: Tensor, reduction: Literal["mean", "sum"] = "mean"
+) -> Tensor:
+    """L1 between predicted normals and the matched target normals, averaged over points: per point the mean of the
+    3 components ("mean", official) or their sum ("sum", the paper's ‖·‖₁, 3× larger).
 
     pred_normals: (B, N, 3); target_normals: (B, M, 3); idx: (B, N) into target. Returns (B,).
     """
-    return (pred_normals - ops.gather_points(target_normals, idx)).abs().mean(dim=(-1, -2))
+    l1 = (pred_normals - ops.gather_points(target_normals, idx)).abs()
+    if reduction == "mean":
+        return l1.mean(dim=(-1, -2))
+    if reduction == "sum":
+        return l1.sum(-1).mean(-1)
+    raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
 
 
 def reconstruction_losses(
@@ -106,8 +136,10 @@ def reconstruction_losses(
     gt_normals: Tensor,
     bidirectional_normal: bool = False,
     match: ops.ChamferMatch | None = None,
+    m2s: Literal["plane", "point"] = "plane",
+    normal_reduction: Literal["mean", "sum"] = "mean",
 ) -> ReconstructionLosses:
-    """Chamfer (point-to-plane m2s + squared s2m) and normal L1 with one nearest-neighbour search.
+    """Chamfer (m2s point-to-plane or point-to-point, + squared s2m) and normal L1 with one nearest-neighbour search.
 
     pred_xyz, pred_normals: (B, N, 3); gt_xyz, gt_normals: (B, M, 3). With `bidirectional_normal` the normal term is
     the mean of pred→GT and GT→pred L1 (the official config). `match` reuses a `ops.chamfer_match(pred, gt)` result.
@@ -115,12 +147,17 @@ def reconstruction_losses(
     """
     if match is None:
         match = ops.chamfer_match(pred_xyz, gt_xyz)
-    m2s = point_to_plane_sqdist(pred_xyz, gt_xyz, gt_normals, match.idx_ab).mean(-1)
+    if m2s == "plane":
+        m2s_t = point_to_plane_sqdist(pred_xyz, gt_xyz, gt_normals, match.idx_ab).mean(-1)
+    elif m2s == "point":
+        m2s_t = match.sqdist_ab.mean(-1)
+    else:
+        raise ValueError(f"m2s must be 'plane' or 'point', got {m2s!r}")
     s2m = match.sqdist_ba.mean(-1)
-    normal = normal_l1(pred_normals, gt_normals, match.idx_ab)
+    normal = normal_l1(pred_normals, gt_normals, match.idx_ab, normal_reduction)
     if bidirectional_normal:
-        normal = 0.5 * (normal + normal_l1(gt_normals, pred_normals, match.idx_ba))
-    return ReconstructionLosses(m2s=m2s, s2m=s2m, normal=normal, match=match)
+        normal = 0.5 * (normal + normal_l1(gt_normals, pred_normals, match.idx_ba, normal_reduction))
+    return ReconstructionLosses(m2s=m2s_t, s2m=s2m, normal=normal, match=match)
 
 
 def chamfer_loss(pred_xyz: Tensor, gt_xyz: Tensor, gt_normals: Tensor) -> Tensor:
@@ -130,26 +167,89 @@ def chamfer_loss(pred_xyz: Tensor, gt_xyz: Tensor, gt_normals: Tensor) -> Tensor
     return (m2s + match.sqdist_ba.mean(-1)).mean()
 
 
-def residual_loss(residual: Tensor) -> Tensor:
-    """Scalar: mean of squared residual components. residual: (B, N, 3) (zeroed where not predicted)."""
-    return residual.square().mean()
+def residual_loss(residual: Tensor, form: Form = "official") -> Tensor:
+    """Scalar residual regulariser. official: mean of the squared components of `residual` (B, Q, 3) — the posed
+    displacements of the unclothed + deformed points, zero on unclothed ones; paper: mean over points of the squared
+    norm of `residual` (B, Q, 3) — the canonical residuals of the deformed points."""
+    if form == "official":
+        return residual.square().mean()
+    if form == "paper":
+        return residual.square().sum(-1).mean()
+    raise ValueError(f"residual form must be 'official' or 'paper', got {form!r}")
 
 
-def code_loss(local_codes: Tensor, global_code: Tensor) -> Tensor:
-    """Scalar: mean(local_codes²) + mean(global_code²). local_codes: (…, V, C); global_code: (…, C)."""
-    return local_codes.square().mean() + global_code.square().mean()
+def code_loss(local_codes: Tensor, global_code: Tensor, form: Form = "official") -> Tensor:
+    """Scalar code regulariser. official: mean(local_codes²) + mean(global_code²), local_codes (…, V, C) the
+    per-vertex codes; paper: mean over points of ‖local_codes‖² + ‖global_code‖², local_codes (…, Q, C) the codes
+    interpolated at the deformed points. global_code: (…, C)."""
+    if form == "official":
+        return local_codes.square().mean() + global_code.square().mean()
+    if form == "paper":
+        return local_codes.square().sum(-1).mean() + global_code.square().sum(-1).mean()
+    raise ValueError(f"code form must be 'official' or 'paper', got {form!r}")
 
 
-def collision_loss(points: Tensor, sdf: Tensor | SDFFunction, eps: float = 0.005) -> Tensor:
-    """Scalar: Σ_points relu(eps − sdf(points)) / B.
+def collision_loss(
+    points: Tensor, sdf: Tensor | SDFFunction, threshold: float = 0.005, form: Form = "official"
+) -> Tensor:
+    """Scalar collision loss of generated points against the posed body.
 
-    points: (B, N, 3) generated points; sdf: their signed distances to the posed body (B, N) (negative inside), or a
-    callable mapping (B, N, 3) → (B, N) (or (B, N, 1)). `eps` is the clearance in metres below which points are
-    penalised linearly.
+    points: (B, N, 3); sdf: their signed distances (B, N) (negative inside), or a callable mapping (B, N, 3) →
+    (B, N) (or (B, N, 1)). official: Σ −sdf over the points with sdf < −threshold (deeper than `threshold` inside),
+    divided by B — zero for points less deep, a jump of `threshold` at that depth; paper: mean over the B · N points
+    of max(threshold − sdf, 0), a margin of `threshold` outside the body.
     """
     values = sdf(points) if callable(sdf) else sdf
     if values.dim() == 3 and values.shape[-1] == 1:
         values = values[..., 0]
     if values.shape != points.shape[:-1]:
         raise ValueError(f"sdf: expected {tuple(points.shape[:-1])}, got {tuple(values.shape)}")
-    return torch.relu(eps - values).sum() / points.shape[0]
+    if form == "official":
+        return torch.where(values < -threshold, -values, torch.zeros_like(values)).sum() / points.shape[0]
+    if form == "paper":
+        return torch.relu(threshold - values).mean()
+    raise ValueError(f"collision form must be 'official' or 'paper', got {form!r}")
+
+
+def compute_losses(
+    model: FreeCloth,
+    out: FreeClothOutput,
+    scan_xyz: torch.Tensor,
+    scan_normal: torch.Tensor,
+    cfg: LossConfig,
+    body_sdf: Any | None = None,
+) -> dict[str, torch.Tensor]:
+    """Unweighted loss terms (scalars) in the forms of `cfg`: chamfer, normal, residual, code, collision (when the
+    model generates and `body_sdf` — a callable (B, N_g, 3) → (B, N_g) signed distance, negative inside — is given),
+    plus the detached diagnostics m2s and s2m. scan_xyz, scan_normal: (B, S, 3)."""
+    with torch.autocast(device_type=out.points.device.type, enabled=False):
+        rec = reconstruction_losses(
+            out.points.float(),
+            out.normals.float(),
+            scan_xyz.float(),
+            scan_normal.float(),
+            cfg.bidirectional_normal,
+            m2s=cfg.chamfer_m2s,
+            normal_reduction=cfg.normal_reduction,
+        )
+        if cfg.residual_form == "official":
+            residual = residual_loss(out.displacement.float(), "official")
+        else:
+            residual = residual_loss(out.residuals[:, model.idx_deformed].float(), "paper")
+        local = model.local_codes if cfg.code_form == "official" else model.interpolated_local_codes()
+        terms = {
+            "chamfer": rec.chamfer,
+            "normal": rec.normal_loss,
+            "residual": residual,
+            "code": code_loss(local, model.global_code, cfg.code_form),
+        }
+        if body_sdf is not None and out.generated.shape[1] > 0:
+            terms["collision"] = collision_loss(
+                out.generated.float(), body_sdf, threshold=cfg.collision_threshold, form=cfg.collision_form
+            )
+        terms["m2s"] = rec.m2s.mean().detach()
+        terms["s2m"] = rec.s2m.mean().detach()
+    return terms
+
+
+WEIGHTED_TERMS = ("chamfer", "normal", "residual", "code", "collision")

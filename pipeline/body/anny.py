@@ -131,17 +131,34 @@ def _build_model_data(path: Path) -> None:
         for f in dataclasses.fields(data)
         if isinstance(getattr(data, f.name), torch.Tensor) and getattr(data, f.name).is_floating_point()
     }
-    data = dataclasses.replace(data, **as_f32)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        data.save_safetensors(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    save_model_data(dataclasses.replace(data, **as_f32), path)
+
+
+def save_model_data(data: Any, path: Path) -> None:
+    """Write anny's ModelData deterministically and atomically: anny's own writer (safetensors) emits the header's
+    metadata map in a random order per process, so the header is re-serialised with sorted keys (the tensor bytes
+    and their offsets are untouched) and the file goes through `atomic_write_bytes` (temp, fsync, rename)."""
+    from pipeline.engine.io import atomic_write_bytes
+
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.name}.") as d:
+        raw = Path(d) / "model.safetensors"
+        data.save_safetensors(raw)
+        atomic_write_bytes(path, canonical_safetensors(raw.read_bytes()))
+
+
+def canonical_safetensors(blob: bytes) -> bytes:
+    """A safetensors file with its JSON header in canonical form (sorted keys, no spaces, padded with spaces to a
+    multiple of 8 as the format requires); the same tensors and metadata always give the same bytes."""
+    import json
+    import struct
+
+    if len(blob) < 8:
+        raise ValueError("not a safetensors file (shorter than its 8-byte header length)")
+    (n,) = struct.unpack("<Q", blob[:8])
+    header = json.loads(blob[8 : 8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
+    text += b" " * (-len(text) % 8)
+    return struct.pack("<Q", len(text)) + text + blob[8 + n :]
 
 
 def _load_anny(path: Path) -> Any:

@@ -14,7 +14,7 @@ import numpy as np
 from pipeline.body.geometry import vertex_normals
 from pipeline.body.model import BodyModel
 from pipeline.body.parts import point_parts
-from pipeline.body.points import BodyPoints, interpolate, point_normals, rasterize_uv
+from pipeline.body.points import BodyPoints, NormalKind, interpolate, point_normals, rasterize_uv
 from pipeline.engine.io import load_npz
 from pipeline.errors import ArtifactError
 
@@ -35,24 +35,31 @@ BODY_ARRAYS: dict[str, tuple[np.dtype, int]] = {
 BODY_KEYS: tuple[str, ...] = tuple(BODY_ARRAYS)
 
 
-def build_body_arrays(model: BodyModel, resolution: int = 256) -> dict[str, np.ndarray]:
+def build_body_arrays(model: BodyModel, resolution: int = 256, normals: NormalKind = "vertex") -> dict[str, np.ndarray]:
     """Everything the `body` artifact stores, from a body model (pure, deterministic).
 
     Returns exactly BODY_KEYS: canonical_vertices (V, 3) f32, faces (F, 3) i32, corner_uvs (F, 3, 2) f32,
     vertex_parts (V,) u8, vertex_normals (V, 3) f32, bp_face (N,) i32, bp_bary (N, 3) f32, bp_pixel (N, 2) i32,
     bp_canonical (N, 3) f32, bp_normal (N, 3) f32, bp_part (N,) u8 (N body points of the UV raster at
-    `resolution`^2).
+    `resolution`^2). normals: how bp_normal is made (``pipeline.body.points.point_normals``).
     """
     bp = rasterize_uv(model.corner_uvs, resolution)
-    return body_arrays(model.canonical_vertices, model.faces, model.corner_uvs, model.vertex_parts, bp)
+    return body_arrays(model.canonical_vertices, model.faces, model.corner_uvs, model.vertex_parts, bp, normals)
 
 
 def body_arrays(
-    vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, vertex_parts: np.ndarray, bp: BodyPoints
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    corner_uvs: np.ndarray,
+    vertex_parts: np.ndarray,
+    bp: BodyPoints,
+    normals: NormalKind = "vertex",
 ) -> dict[str, np.ndarray]:
     """The body artifact's arrays (exactly BODY_KEYS and dtypes) from a canonical mesh and its body points.
 
-    vertices: (V, 3), faces: (F, 3), corner_uvs: (F, 3, 2), vertex_parts: (V,), bp: the N body points.
+    vertices: (V, 3), faces: (F, 3), corner_uvs: (F, 3, 2), vertex_parts: (V,), bp: the N body points; normals:
+    bp_normal as interpolated vertex normals ('vertex', ours) or face normals ('face', FreeCloth's); the
+    vertex_normals key is the vertex normals either way.
     """
     verts = np.asarray(vertices, dtype=np.float32)
     faces = np.asarray(faces, dtype=np.int32)
@@ -67,7 +74,7 @@ def body_arrays(
         "bp_bary": bp.bary,
         "bp_pixel": bp.pixel,
         "bp_canonical": interpolate(verts, faces, bp).astype(np.float32),
-        "bp_normal": point_normals(verts, faces, bp),
+        "bp_normal": point_normals(verts, faces, bp, normals),
         "bp_part": point_parts(parts, faces, bp.face, bp.bary),
     }
     return {k: np.ascontiguousarray(arrays[k], dtype=BODY_ARRAYS[k][0]) for k in BODY_KEYS}

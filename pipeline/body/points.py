@@ -8,10 +8,16 @@ image is the texture as usually displayed (v = 1 at the top row). Points are ord
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-from pipeline.body.geometry import barycentric_interpolate, normalize, vertex_normals
+from pipeline.body.geometry import barycentric_interpolate, face_normals, normalize, vertex_normals
+
+# How body-point normals are made: 'vertex' (ours: interpolated area-weighted vertex normals, smooth across edges)
+# or 'face' (FreeCloth's: the unit normal (v1 - v0) x (v2 - v1) of the point's face, constant over the face).
+NormalKind = Literal["vertex", "face"]
+NORMAL_KINDS: tuple[str, ...] = ("vertex", "face")
 
 
 @dataclass(frozen=True)
@@ -128,8 +134,33 @@ def point_transforms(
     return blend.astype(np.float32)
 
 
-def point_normals(vertices: np.ndarray, faces: np.ndarray, bp: BodyPoints) -> np.ndarray:
-    """Unit normals at the body points: interpolated area-weighted vertex normals. vertices: (V, 3) -> (N, 3)."""
+def lbs_blend_error(
+    vertex_transforms: np.ndarray, faces: np.ndarray, bp: BodyPoints, canonical_vertices: np.ndarray
+) -> np.ndarray:
+    """How far the plain barycentric blend of the vertex transforms maps the canonical body points from the posed
+    surface: |(sum_k b_k T_k) [c, 1] - sum_k b_k T_k [c_k, 1]| per point, (N,) float32 metres. It is the second-order
+    term `point_transforms(..., canonical_vertices)` corrects the translation by; zero where a face's three vertex
+    transforms are equal. vertex_transforms: (V, 4, 4) or (V, 3, 4)."""
+    t = np.asarray(vertex_transforms, dtype=np.float64)[:, :3, :4]
+    c = np.asarray(canonical_vertices, dtype=np.float64)
+    blend = interpolate(t, faces, bp)
+    c_p = interpolate(c, faces, bp)
+    posed = interpolate(np.einsum("vij,vj->vi", t[:, :, :3], c) + t[:, :, 3], faces, bp)
+    moved = np.einsum("nij,nj->ni", blend[:, :, :3], c_p) + blend[:, :, 3]
+    return np.linalg.norm(moved - posed, axis=1).astype(np.float32)
+
+
+def point_normals(vertices: np.ndarray, faces: np.ndarray, bp: BodyPoints, kind: NormalKind = "vertex") -> np.ndarray:
+    """Unit normals at the body points. vertices: (V, 3) -> (N, 3) float32.
+
+    kind 'vertex': interpolated area-weighted vertex normals; 'face': the normal of each point's face (FreeCloth's
+    ``sample_points_with_bary``: (v1 - v0) x (v2 - v1), which is (v1 - v0) x (v2 - v0), i.e. ``face_normals``).
+    On the SMPL-X template at the 47,911 UV points the two differ by 5.1 deg mean, 12.4 deg p95, 85 deg max.
+    """
+    if kind == "face":
+        return face_normals(vertices, faces)[np.asarray(bp.face)]
+    if kind != "vertex":
+        raise ValueError(f"point_normals: kind must be one of {NORMAL_KINDS}, got {kind!r}")
     n = interpolate(vertex_normals(vertices, faces), faces, bp)
     return normalize(n.astype(np.float64)).astype(np.float32)
 

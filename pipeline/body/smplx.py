@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -43,8 +44,8 @@ SMPLX_TO_FREECLOTH: np.ndarray = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0
 #   thumb; 3 joints each)
 #   21 r_wrist, 40-54 right fingers                                 HAND_R
 #
-# REFERENCE section 2 names hands/feet as dominant joint in [7, 8, 10, 11, 20, 21]; with the 55-joint SMPL-X weights
-# most finger vertices are dominated by a finger joint (25-54), so those count as hand as well.
+# REFERENCE section 2 names hands/feet as dominant joint in [7, 8, 10, 11, 20, 21] after SkiRT's merge (below); the
+# finger rows 25-54 only matter for the 'dominant' rule, where a finger joint can win the 55-way argmax.
 _JOINT_PART_GROUPS: dict[Part, tuple[int, ...]] = {
     Part.TORSO: (0, 3, 6, 9, 13, 14),
     Part.HEAD: (12, 15, 22, 23, 24),
@@ -63,6 +64,20 @@ SMPLX_JOINT_PARTS: np.ndarray = np.zeros(SMPLX_JOINTS, dtype=np.uint8)
 for _part, _joints in _JOINT_PART_GROUPS.items():
     SMPLX_JOINT_PARTS[list(_joints)] = int(_part)
 assert sorted(j for js in _JOINT_PART_GROUPS.values() for j in js) == list(range(SMPLX_JOINTS))
+
+# The SMPL-X kinematic tree (parent of each of the 55 joints; the model file's kintree_table row 0 when it has one):
+# body 0-21, jaw 22 and eyes 23/24 under the head 15, 15 left-hand finger joints (3 per finger) under the left wrist
+# 20, 15 right-hand ones under the right wrist 21.
+SMPLX_PARENTS: np.ndarray = np.array(
+    [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 15, 15, 15]
+    + [j for w in (20, 21) for b in range(5) for j in (w, 25 + 15 * (w - 20) + 3 * b, 26 + 15 * (w - 20) + 3 * b)],
+    dtype=np.int64,
+)
+# SkiRT's rule (``get_body_lbsw``): only the body joints 0-21 count; every joint above 21 gives its weight to its
+# nearest ancestor among them (fingers -> wrist, jaw/eyes -> head) before the argmax.
+BODY_JOINTS = 22
+PartRule = Literal["skirt", "dominant"]
+PART_RULES: tuple[str, ...] = ("skirt", "dominant")
 
 
 def axes_points(points: np.ndarray, to_freecloth_axes: bool) -> np.ndarray:
@@ -105,21 +120,55 @@ class SmplxModel:
         """(V,) int32 index of each vertex's largest LBS weight (lowest index on ties)."""
         return np.argmax(self.weights, axis=1).astype(np.int32)
 
-    def vertex_parts(self) -> np.ndarray:
-        """(V,) uint8 part codes (pipeline.body.parts.Part) of the dominant joints (``SMPLX_JOINT_PARTS``)."""
-        return smplx_vertex_parts(self.weights)
+    def vertex_parts(self, rule: PartRule = "skirt") -> np.ndarray:
+        """(V,) uint8 part codes (pipeline.body.parts.Part) by `rule` (see `smplx_vertex_parts`), with the file's
+        kinematic tree when it has one."""
+        return smplx_vertex_parts(self.weights, rule, self.parents)
 
 
-def smplx_vertex_parts(weights: np.ndarray) -> np.ndarray:
-    """weights: (V, 55) SMPL-X LBS weights -> (V,) uint8 Part code of each vertex's dominant joint.
+def body_joint_ancestors(parents: np.ndarray | None = None, n_body: int = BODY_JOINTS) -> np.ndarray:
+    """(J,) int64: each joint itself when < n_body, else its nearest ancestor below n_body (walking `parents`,
+    default ``SMPLX_PARENTS``). A chain that never reaches a body joint is a ValueError."""
+    par = SMPLX_PARENTS if parents is None else np.asarray(parents, dtype=np.int64)
+    out = np.arange(len(par), dtype=np.int64)
+    for j in range(n_body, len(par)):
+        a, steps = j, 0
+        while a >= n_body:
+            a, steps = int(par[a]), steps + 1
+            if a < 0 or steps > len(par):
+                raise ValueError(f"body_joint_ancestors: joint {j} has no ancestor among joints 0-{n_body - 1}")
+        out[j] = a
+    return out
 
-    See the table above ``SMPLX_JOINT_PARTS``: hands/feet are the dominant joints 20/21 (+ fingers 25-54) and 7/10,
-    8/11; head 12, 15, 22, 23, 24; upper legs 1/2; lower legs 4/5; arms 16/18, 17/19; torso otherwise.
+
+def merged_body_weights(weights: np.ndarray, parents: np.ndarray | None = None) -> np.ndarray:
+    """SkiRT's merge: (V, 55) LBS weights -> (V, 22) float64, each joint above 21 added to its body ancestor."""
+    w = np.asarray(weights, dtype=np.float64)
+    anc = body_joint_ancestors(parents)
+    out = np.zeros((w.shape[0], BODY_JOINTS))
+    np.add.at(out.T, anc, w.T)
+    return out
+
+
+def smplx_vertex_parts(weights: np.ndarray, rule: PartRule = "skirt", parents: np.ndarray | None = None) -> np.ndarray:
+    """weights: (V, 55) SMPL-X LBS weights -> (V,) uint8 Part code of each vertex.
+
+    rule 'skirt' (the official one: SkiRT's hand/feet rule that FreeCloth's unclothed region follows): merge the
+    weights of joints 22-54 into their ancestor among joints 0-21 (``merged_body_weights``; `parents` default
+    ``SMPLX_PARENTS``), then the argmax; hands/feet are the dominant joints [7, 8, 10, 11, 20, 21].
+    rule 'dominant' (ours before): the argmax over all 55 joints, finger joints then mapped to the hands, jaw/eyes
+    to the head. Both map the winning joint through the table above ``SMPLX_JOINT_PARTS`` (head 12, 15; upper legs
+    1/2; lower legs 4/5; arms 16/18, 17/19; feet 7/10, 8/11; hands 20/21; torso otherwise). They differ where the
+    small finger (or jaw) weights together outweigh a forearm (or neck/spine) joint, or split a wrist's lead.
     """
     w = np.asarray(weights)
     if w.ndim != 2 or w.shape[1] != SMPLX_JOINTS:
         raise ValueError(f"smplx_vertex_parts: weights must be (V, {SMPLX_JOINTS}), got {w.shape}")
-    return SMPLX_JOINT_PARTS[np.argmax(w, axis=1)]
+    if rule == "skirt":
+        return SMPLX_JOINT_PARTS[np.argmax(merged_body_weights(w, parents), axis=1)]
+    if rule == "dominant":
+        return SMPLX_JOINT_PARTS[np.argmax(w, axis=1)]
+    raise ValueError(f"smplx_vertex_parts: rule must be one of {PART_RULES}, got {rule!r}")
 
 
 def smplx_model_file(model_path: Path | str) -> Path:

@@ -8,14 +8,15 @@ stage and everything downstream only.
 Atomicity: a stage writes into ``<cache>/tmp/<unique>/``; the engine hashes the files, writes ``manifest.json``, fsyncs
 and renames the directory into place. An artifact therefore exists whole or not at all — a stage that raises, Ctrl-C or
 kill -9 leaves only a temp directory, which the next run removes. A file lock per key (``fcntl.flock``) makes a second
-process wait for the first and then reuse its result.
+process wait for the first and then reuse its result; a shared 'in use' lock per key (``Cache.reading``), held by a
+run on every artifact it uses, keeps ``freecloth gc`` (``pipeline.engine.lifecycle``) from removing it meanwhile.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
+import functools
 import importlib
 import os
 import platform
@@ -30,13 +31,15 @@ from typing import Any, Protocol, TypeVar
 
 from pydantic import BaseModel
 
-from pipeline.engine.io import canonical_json, fsync_dir, read_json, sha256_file, write_json
+from pipeline.engine.executors import Executor, LocalExecutor
+from pipeline.engine.io import fsync_dir, read_json, sha256_file, write_json
+from pipeline.engine.manifest import MANIFEST, key_of, read_manifest, seal
+from pipeline.engine.manifest import verify as verify  # re-exported: `from pipeline.engine.cache import verify`
 from pipeline.errors import ArtifactError, FreeclothError
 
 T = TypeVar("T")
 R = TypeVar("R")
 
-MANIFEST = "manifest.json"
 ENGINE_VERSION = "2"  # bump when the bytes a stage writes change for the same inputs (e.g. npz level)
 
 
@@ -68,16 +71,7 @@ class Stage:
 
 def artifact_key(stage: Stage, params: BaseModel, input_keys: dict[str, str]) -> str:
     """sha256 over (engine version, stage name, stage version, canonical params JSON, input keys)."""
-    payload = canonical_json(
-        {
-            "engine": ENGINE_VERSION,
-            "stage": stage.name,
-            "version": stage.version,
-            "params": params.model_dump(mode="json"),
-            "inputs": input_keys,
-        }
-    )
-    return hashlib.sha256(payload.encode()).hexdigest()
+    return key_of(ENGINE_VERSION, stage.name, stage.version, params.model_dump(mode="json"), input_keys)
 
 
 # -------------------------------------------------------------------------------------------------------- artifacts
@@ -97,7 +91,8 @@ class Artifact:
 
     @property
     def manifest(self) -> dict[str, Any]:
-        return read_json(self.path / MANIFEST)
+        """The checked manifest (an ArtifactError naming the file and field when it is unreadable or incomplete)."""
+        return read_manifest(self.path / MANIFEST)
 
 
 class Cache:
@@ -125,18 +120,48 @@ class Cache:
             finally:
                 fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
+    @contextlib.contextmanager
+    def reading(self, key: str) -> Iterator[None]:
+        """Shared 'in use' lock of an artifact (``locks/<key>.use``): `gc` never removes an artifact while any process
+        holds it. Separate from `lock`, so builders never wait for readers."""
+        with open(self.root / "locks" / f"{key}.use", "a+") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_SH)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    @contextlib.contextmanager
+    def try_claim(self, key: str) -> Iterator[bool]:
+        """Both locks of `key`, exclusive and without waiting: yields False when a process builds or reads it."""
+        with open(self.root / "locks" / f"{key}.lock", "a+") as b, open(self.root / "locks" / f"{key}.use", "a+") as u:
+            try:
+                fcntl.flock(b.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(u.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                yield False
+                return
+            try:
+                yield True
+            finally:
+                fcntl.flock(u.fileno(), fcntl.LOCK_UN)
+                fcntl.flock(b.fileno(), fcntl.LOCK_UN)
+
     def set_ref(self, subject: str, stage: str, key: str) -> None:
         write_json(self.root / "refs" / subject / f"{stage}.json", {"stage": stage, "key": key})
 
+    def drop_ref(self, subject: str, stage: str) -> None:
+        (self.root / "refs" / subject / f"{stage}.json").unlink(missing_ok=True)
+
     def ref(self, subject: str, stage: str) -> str | None:
         p = self.root / "refs" / subject / f"{stage}.json"
-        return read_json(p)["key"] if p.is_file() else None
+        return _ref_key(p) if p.is_file() else None
 
     def refs(self) -> dict[str, dict[str, str]]:
         """subject -> stage -> key of the latest run."""
         out: dict[str, dict[str, str]] = {}
         for p in sorted((self.root / "refs").glob("*/*.json")):
-            out.setdefault(p.parent.name, {})[p.stem] = read_json(p)["key"]
+            out.setdefault(p.parent.name, {})[p.stem] = _ref_key(p)
         return out
 
     def artifacts(self) -> list[Artifact]:
@@ -155,21 +180,34 @@ class Cache:
             raise FreeclothError(f"{self.root}: key prefix '{prefix}' is ambiguous ({len(hits)} artifacts)")
         return hits[0]
 
-    def clean_tmp(self) -> int:
-        """Remove temp directories left by dead processes (kill -9, power loss). Returns how many."""
-        n = 0
-        for p in (self.root / "tmp").iterdir():
+    def stale_tmp(self) -> list[Path]:
+        """Temp directories left by dead processes (kill -9, power loss): their name carries no live pid."""
+        out = []
+        for p in sorted((self.root / "tmp").iterdir()):
             pid = p.name.split("-")[-2] if p.name.count("-") >= 2 else ""
             if pid.isdigit() and _alive(int(pid)):
                 continue
+            out.append(p)
+        return out
+
+    def clean_tmp(self) -> int:
+        """Remove the `stale_tmp` directories. Returns how many."""
+        stale = self.stale_tmp()
+        for p in stale:
             shutil.rmtree(p, ignore_errors=True)
-            n += 1
-        return n
+        return len(stale)
 
     def new_tmp(self, stage: str) -> Path:
         p = self.root / "tmp" / f"{stage}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         p.mkdir(parents=True)
         return p
+
+
+def _ref_key(p: Path) -> str:
+    ref = read_json(p)
+    if not isinstance(ref, dict) or not isinstance(ref.get("key"), str):
+        raise ArtifactError(f"{p}: key: missing or not a string (delete the file; the next run rewrites it)")
+    return ref["key"]
 
 
 def _alive(pid: int) -> bool:
@@ -221,6 +259,7 @@ class StageContext:
     cache: Cache
     reporter: Reporter = field(default_factory=NullReporter)
     workers: int = 1
+    executor: Executor | None = None  # None: LocalExecutor(workers)
 
     def track(self, items: Sequence[T]) -> Iterator[T]:
         """Iterate while advancing the progress bar."""
@@ -235,31 +274,15 @@ class StageContext:
         items: Sequence[T],
         initializer: Callable[..., None] | None = None,
         initargs: tuple[Any, ...] = (),
+        labels: Sequence[str] | None = None,
     ) -> list[R]:
-        """Ordered map over items, fanned out to a process pool when workers > 1 (results identical either way)."""
+        """Ordered map over items on the run's executor (a fork pool when workers > 1, or Ray tasks; results
+        identical either way). `initializer(*initargs)` sets per-process state; `labels` name items in errors."""
         self.reporter.stage_total(self.stage.name, len(items))
-        if self.workers <= 1 or len(items) <= 1:
-            if initializer is not None:
-                initializer(*initargs)
-            out = []
-            for it in items:
-                out.append(fn(it))
-                self.reporter.stage_advance(self.stage.name)
-            return out
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        # fork keeps start-up cheap (no re-import of torch/anny per worker); workers are pure functions of their item.
-        ctx = mp.get_context("fork")
-        results: list[Any] = [None] * len(items)
-        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=initializer, initargs=initargs) as ex:
-            futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
-            from concurrent.futures import as_completed
-
-            for f in as_completed(futs):
-                results[futs[f]] = f.result()
-                self.reporter.stage_advance(self.stage.name)
-        return results
+        ex = self.executor or LocalExecutor(self.workers)
+        where = f"subject {getattr(self.subject, 'id', '?')}, stage {self.stage.name}"
+        tick = functools.partial(self.reporter.stage_advance, self.stage.name)
+        return ex.map(fn, items, initializer, initargs, labels=labels, where=where, advance=tick)
 
 
 @dataclass(frozen=True)
@@ -333,9 +356,12 @@ class Pipeline:
         force: Iterable[str] = (),
         reporter: Reporter | None = None,
         workers: int = 1,
+        executor: Executor | None = None,
     ) -> dict[str, StageResult]:
-        """Build what is missing for `targets`; `force` re-runs those stages and everything downstream of them."""
+        """Build what is missing for `targets`; `force` re-runs those stages and everything downstream of them.
+        `executor` runs the stages and their per-frame work (default: this process + a fork pool of `workers`)."""
         reporter = reporter or NullReporter()
+        executor = executor or LocalExecutor(workers)
         force = set(force)
         for f in force:
             if f not in self.stages:
@@ -343,10 +369,18 @@ class Pipeline:
         forced = self.downstream(force)
         cache.clean_tmp()
         results: dict[str, StageResult] = {}
-        for ps in self.plan(subject, targets):
-            inputs = {i: results[i].artifact for i in ps.stage.inputs}
-            results[ps.stage.name] = _run_one(ps, subject, cache, inputs, ps.stage.name in forced, reporter, workers)
-            cache.set_ref(subject.id, ps.stage.name, ps.key)
+        with contextlib.ExitStack() as in_use:  # every artifact of the run stays 'in use' (safe from gc) until it ends
+            for ps in self.plan(subject, targets):
+                inputs = {i: results[i].artifact for i in ps.stage.inputs}
+                redo = ps.stage.name in forced
+                while True:
+                    res = _run_one(ps, subject, cache, inputs, redo, reporter, executor)
+                    in_use.enter_context(cache.reading(ps.key))
+                    if cache.get(ps.stage.name, ps.key) is not None:
+                        break
+                    redo = False  # removed by gc between its build and our claim: build it again
+                results[ps.stage.name] = res
+                cache.set_ref(subject.id, ps.stage.name, ps.key)
         return results
 
 
@@ -357,17 +391,19 @@ def _run_one(
     inputs: dict[str, Artifact],
     force: bool,
     reporter: Reporter,
-    workers: int,
+    executor: Executor,
 ) -> StageResult:
     name, key = ps.stage.name, ps.key
     art = cache.get(name, key)
     if art is not None and not force:
+        _check_cached(art)
         reporter.stage_start(name, key, cached=True)
         reporter.stage_done(name, key, "cached", 0.0)
         return StageResult(name, key, "cached", 0.0, art)
     with cache.lock(key):
         art = cache.get(name, key)
         if art is not None and not force:  # another process built it while we waited
+            _check_cached(art)
             reporter.stage_start(name, key, cached=True)
             reporter.stage_done(name, key, "cached", 0.0)
             return StageResult(name, key, "cached", 0.0, art)
@@ -375,8 +411,9 @@ def _run_one(
         tmp = cache.new_tmp(name)
         t0 = time.perf_counter()
         try:
-            ctx = StageContext(ps.stage, subject, ps.params, inputs, tmp, cache, reporter, workers)
-            stats = ps.stage.resolve()(ctx) or {}
+            workers = getattr(executor, "workers", 1)
+            ctx = StageContext(ps.stage, subject, ps.params, inputs, tmp, cache, reporter, workers, executor)
+            stats = executor.run_stage(ctx) or {}
             seconds = time.perf_counter() - t0
             _check_outputs(ps.stage, tmp)
             _write_manifest(ps, subject, inputs, tmp, stats, seconds)
@@ -395,6 +432,14 @@ def _run_one(
             raise
     reporter.stage_done(name, key, "ran", seconds)
     return StageResult(name, key, "ran", seconds, Artifact(name, key, final))
+
+
+def _check_cached(art: Artifact) -> None:
+    """A cached artifact is used only when its manifest is readable and complete (never a KeyError later)."""
+    try:
+        art.manifest  # noqa: B018 (reading it checks it)
+    except ArtifactError as e:
+        raise ArtifactError(f"{e}; rebuild it with --force {art.stage}") from None
 
 
 def _check_outputs(stage: Stage, out: Path) -> None:
@@ -445,6 +490,7 @@ def _write_manifest(
             with open(p, "rb") as f:
                 os.fsync(f.fileno())
     manifest = {
+        "engine": ENGINE_VERSION,
         "stage": ps.stage.name,
         "version": ps.stage.version,
         "key": ps.key,
@@ -457,22 +503,5 @@ def _write_manifest(
         "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "libraries": library_versions(),
     }
-    write_json(out / MANIFEST, manifest)
+    write_json(out / MANIFEST, seal(manifest))
     fsync_dir(out)
-
-
-def verify(artifact: Artifact) -> list[str]:
-    """Re-hash every file of the artifact; returns the problems found (empty = intact)."""
-    man = artifact.manifest
-    problems = []
-    recorded = man.get("files", {})
-    actual = {p.relative_to(artifact.path).as_posix() for p in artifact.path.rglob("*") if p.is_file()} - {MANIFEST}
-    for rel, entry in recorded.items():
-        p = artifact.path / rel
-        if not p.is_file():
-            problems.append(f"{p}: missing")
-        elif p.stat().st_size != entry["size"] or sha256_file(p) != entry["sha256"]:
-            problems.append(f"{p}: content changed (sha256 differs from manifest)")
-    for rel in sorted(actual - set(recorded)):
-        problems.append(f"{artifact.path / rel}: not in manifest")
-    return problems

@@ -11,7 +11,9 @@ import io
 import json
 import os
 import tempfile
+import tokenize
 import zipfile
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -34,7 +36,8 @@ def fsync_dir(path: Path) -> None:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` via a temp file in the same directory, fsync, rename."""
+    """Write `data` to `path` via a temp file in the same directory, fsync, rename. A failed write (a full disk)
+    leaves no temp file and raises the OSError with `path` as its filename (Python's write errors carry none)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -45,6 +48,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename is None:
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -111,6 +119,20 @@ def save_npz(path: Path, compress: bool = True, **arrays: np.ndarray) -> None:
     atomic_write_bytes(Path(path), npz_bytes(arrays, compress=compress))
 
 
+# What numpy / zipfile raise for a damaged npz (tests/test_fuzz_readers.py found the less obvious ones).
+_NPZ_ERRORS = (
+    zipfile.BadZipFile,
+    NotImplementedError,
+    zlib.error,
+    ValueError,
+    OSError,
+    EOFError,
+    SyntaxError,
+    tokenize.TokenError,
+    MemoryError,
+)
+
+
 def load_npz(path: Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
     """Load an .npz fully into memory, checking that `keys` are present; errors name the file and the key."""
     path = Path(path)
@@ -122,8 +144,8 @@ def load_npz(path: Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ArtifactError(f"{path}: file missing") from None
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise ArtifactError(f"{path}: unreadable npz ({e})") from None
+    except _NPZ_ERRORS as e:
+        raise ArtifactError(f"{path}: unreadable npz ({' '.join(str(e).split())})") from None
 
 
 def png_bytes(image: np.ndarray) -> bytes:

@@ -105,7 +105,35 @@ def synthetic_scene(
     from pipeline.body.arrays import build_body_arrays
     from pipeline.body.geometry import sample_surface
 
-    torso_r, leg_r, leg_x, arm_r = 0.14, 0.065, 0.08, 0.04
+    body_model = _synthetic_body(hem_z, waist_z)
+    body = build_body_arrays(body_model, 256)
+    V, F = body_model.canonical_vertices, body_model.faces
+    scan_v, scan_f, scan_face_label = _synthetic_scan(
+        V, F, body_model.vertex_parts, hem_z, waist_z, hem_radius, top_offset
+    )
+    samples = sample_surface(scan_v, scan_f, 20000, np.random.default_rng(0))
+    frame = {
+        "pose": np.zeros(0, dtype=np.float32),
+        "posed_vertices": V.copy(),
+        "vertex_transforms": np.broadcast_to(np.eye(4, dtype=np.float32), (len(V), 4, 4)).copy(),
+        "scan_vertices": scan_v,
+        "scan_faces": scan_f,
+        "scan_face_label": scan_face_label,
+        "scan_points": samples.points,
+        "scan_normals": samples.normals,
+        "scan_label": scan_face_label[samples.face],
+        "bp_gt_label": _synthetic_gt(body, hem_z, waist_z),
+        "clearance": np.asarray(hem_radius - _TORSO_R, dtype=np.float32),
+    }
+    return body, frame
+
+
+_TORSO_R = 0.14
+
+
+def _synthetic_body(hem_z: float, waist_z: float) -> SyntheticBody:
+    """The tube body of `synthetic_scene` (the legs have rings at the hem and the part boundaries)."""
+    torso_r, leg_r, leg_x, arm_r = _TORSO_R, 0.065, 0.08, 0.04
     pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # verts, faces, uvs, vertex part
 
     def add(v: np.ndarray, f: np.ndarray, uv: np.ndarray, part: np.ndarray) -> None:
@@ -159,13 +187,23 @@ def synthetic_scene(
         offset += len(v)
     V = np.concatenate(verts).astype(np.float32)
     F = np.concatenate(faces).astype(np.int32)
-    body_model = SyntheticBody(V, F, np.concatenate(uvs).astype(np.float32), np.concatenate(parts).astype(np.uint8))
-    body = build_body_arrays(body_model, 256)
+    return SyntheticBody(V, F, np.concatenate(uvs).astype(np.float32), np.concatenate(parts).astype(np.uint8))
 
-    # ---- scan: visible skin + top + skirt
+
+def _synthetic_scan(
+    V: np.ndarray,
+    F: np.ndarray,
+    vertex_parts: np.ndarray,
+    hem_z: float,
+    waist_z: float,
+    hem_radius: float,
+    top_offset: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The scan of `synthetic_scene`: (vertices (Vs, 3) float32, faces (Fs, 3) int32, face labels (Fs,) uint8)."""
+    torso_r = _TORSO_R
     vf = V[F].astype(np.float64)
     cz = vf[..., 2].mean(axis=1)
-    fpart = np.asarray(body_model.vertex_parts)[F[:, 0]].astype(np.int64)
+    fpart = np.asarray(vertex_parts)[F[:, 0]].astype(np.int64)
     is_leg = np.isin(fpart, [int(p) for p in (*LEG_PARTS, Part.FOOT_L, Part.FOOT_R)])
     is_arm = np.isin(fpart, [int(p) for p in (Part.ARM_L, Part.ARM_R, Part.HAND_L, Part.HAND_R)])
     skin_face = (
@@ -202,9 +240,11 @@ def synthetic_scene(
     remap[used] = np.arange(len(used))
     scan_v, scan_f = scan_v[used], remap[scan_f].astype(np.int32)
     scan_face_label = np.concatenate(parts_l).astype(np.uint8)
-    samples = sample_surface(scan_v, scan_f, 20000, np.random.default_rng(0))
+    return scan_v, scan_f, scan_face_label
 
-    # ---- GT per body point
+
+def _synthetic_gt(body: dict[str, np.ndarray], hem_z: float, waist_z: float) -> np.ndarray:
+    """GT label per body point of `synthetic_scene`. -> (N,) uint8."""
     bp = body["bp_canonical"].astype(np.float64)
     part = body["bp_part"].astype(np.int64)
     torso_or_leg = np.isin(part, [int(Part.TORSO), *(int(p) for p in LEG_PARTS)])
@@ -215,17 +255,4 @@ def synthetic_scene(
     gt[under_skirt] = GENERATED
     gt[bare_leg | bare_arm] = UNCLOTHED
     gt[np.isin(part, sorted(int(p) for p in UNCLOTHED_PARTS))] = UNCLOTHED
-    frame = {
-        "pose": np.zeros(0, dtype=np.float32),
-        "posed_vertices": V.copy(),
-        "vertex_transforms": np.broadcast_to(np.eye(4, dtype=np.float32), (len(V), 4, 4)).copy(),
-        "scan_vertices": scan_v,
-        "scan_faces": scan_f,
-        "scan_face_label": scan_face_label,
-        "scan_points": samples.points,
-        "scan_normals": samples.normals,
-        "scan_label": scan_face_label[samples.face],
-        "bp_gt_label": gt,
-        "clearance": np.asarray(hem_radius - torso_r, dtype=np.float32),
-    }
-    return body, frame
+    return gt

@@ -25,14 +25,18 @@ def run_body(ctx: StageContext) -> dict[str, Any]:
     from pipeline.body.parts import parts_png
 
     p = ctx.params
+    choices: dict[str, Any] = {}  # explicit choices (ReSynth: canonical, normals, part rule) for the manifest
+    notes: list[str] = []  # and the lines the CLI prints for them
     if p.source == "resynth":
-        from pipeline.sources.resynth.assets import resynth_body_arrays
+        from pipeline.sources.resynth.assets import choice_notes, resynth_body
 
-        arrays = resynth_body_arrays(
-            p.resynth.root, p.resynth.subject, p.resynth.uv_assets, p.body.model_path, resolution=p.body.uv_resolution
-        )
+        arrays, choices = resynth_body(p.resynth, p.body)
+        notes = choice_notes(choices)
     else:
-        arrays = build_body_arrays(body_model_for(p, ctx.cache.root), resolution=p.body.uv_resolution)
+        normals = p.body.normals or "vertex"
+        arrays = build_body_arrays(body_model_for(p, ctx.cache.root), resolution=p.body.uv_resolution, normals=normals)
+        choices = {"normals": normals} if p.body.normals else {}
+        notes = [f"normals: {normals} [body.normals]"] if choices else []
     save_npz(ctx.out_dir / "body.npz", **arrays)
     parts_png(
         ctx.out_dir / "parts.png",
@@ -46,6 +50,7 @@ def run_body(ctx: StageContext) -> dict[str, Any]:
         "faces": len(arrays["faces"]),
         "body_points": len(arrays["bp_face"]),
         "faces_with_points": len(np.unique(arrays["bp_face"])),
+        **({"choices": choices, "notes": notes} if choices else {}),
     }
 
 

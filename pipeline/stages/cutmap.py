@@ -345,14 +345,52 @@ def run_cutmap(ctx: StageContext) -> dict[str, Any]:
     views = load_views(ctx.inputs["render"])
     masks = load_masks(ctx.inputs["segment"])
     result = compute_cutmap(views, masks, frame, body, CutmapParams.model_validate(ctx.params.cutmap))
+    ours = result["labels"]
+    gt = frame["bp_gt_label"]
+    source = getattr(ctx.params, "source", None)  # ReSynth: 'ours' | 'official' (stages.cutmap.source); demo: None
+    if source == "official":  # FreeCloth's cut_map.pkl is the artifact's cut map; ours is only scored against it
+        if np.any(gt == 255):
+            raise FreeclothError(f"{ctx.subject.id}: stages.cutmap.source: 'official' but frame {fid} has no cut map")
+        result = _official_result(gt, body, frame["posed_vertices"], result["uv_labels"].shape[0])
     save_npz(ctx.out_dir / "cutmap.npz", **cutmap_arrays(result))
     labels = result["labels"]
     stats: dict[str, Any] = {"frame": fid, "counts": {str(k): int((labels == k).sum()) for k in (0, 1, 2)}}
-    gt = frame["bp_gt_label"]
     if np.all(gt != 255):
-        stats["accuracy"] = {k: round(float(v), 4) for k, v in cutmap_accuracy(labels, gt).items()}
+        stats["accuracy"] = {k: round(float(v), 4) for k, v in cutmap_accuracy(ours, gt).items()}
+    if source is not None:
+        stats["source"] = source
+        notes = [f"cut map: {source} ({'cut_map.pkl' if source == 'official' else 'computed'}) [stages.cutmap.source]"]
+        if "accuracy" in stats:
+            a = stats["accuracy"]
+            notes.append(
+                "ours vs official: IoU "
+                + ", ".join(f"{n} {a[f'iou_{n}']:.3f}" for n in LABEL_NAMES)
+                + f", accuracy {a['accuracy']:.3f}"
+            )
+        if source == "official":
+            stats["ours_counts"] = {str(k): int((ours == k).sum()) for k in (0, 1, 2)}
+        stats["notes"] = notes
     title = f"{ctx.subject.id}  frame {fid}  " + (
         f"IoU generated {stats['accuracy']['iou_generated']:.3f}" if "accuracy" in stats else ""
     )
     save_png(ctx.out_dir / "cutmap.png", cutmap_viz(views, masks, result, body, frame["posed_vertices"], title=title))
     return stats
+
+
+def _official_result(
+    labels: np.ndarray, body: Mapping[str, np.ndarray], posed_vertices: np.ndarray, resolution: int
+) -> dict[str, np.ndarray]:
+    """The cutmap arrays of given labels (FreeCloth's cut map): labels (N,) uint8 in {0, 1, 2} -> {labels,
+    face_labels, uv_labels, counts} as `compute_cutmap` returns them."""
+    lab = np.asarray(labels, dtype=np.uint8)
+    pts = posed_body_points(body, posed_vertices)
+    faces = np.asarray(body["faces"])
+    face_labels = face_labels_from_points(
+        lab, body["bp_face"], faces, np.asarray(body["vertex_parts"]), posed_vertices, pts
+    )
+    return {
+        "labels": lab,
+        "face_labels": face_labels,
+        "uv_labels": uv_label_image(lab, body["bp_pixel"], resolution),
+        "counts": np.bincount(lab, minlength=3).astype(np.int64),
+    }

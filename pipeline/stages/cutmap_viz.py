@@ -119,35 +119,52 @@ def cutmap_viz(
     views/masks: as for `compute_cutmap`; result: its output; body: the body artifact; posed_vertices: (V, 3) the
     frame's posed body; tile: side of each panel. Returns (2 * tile + 28, 3 * tile, 3) uint8.
     """
+    labels = np.asarray(result["labels"]).astype(np.int64)
+    top = [_mask_panel(views, masks, name, tile) for name in ("front", "back")]
+    top.append(_uv_panel(np.asarray(result["uv_labels"]), tile))
+    bottom = _body_point_panels(labels, body, posed_vertices, tile)
+    grid = np.concatenate([np.concatenate(top, axis=1), np.concatenate(bottom, axis=1)], axis=0)
+    return np.concatenate([grid, _legend(labels, grid.shape[1], title)], axis=0)
+
+
+def _mask_panel(
+    views: Mapping[str, Mapping[str, Any]], masks: Mapping[str, np.ndarray], name: str, tile: int
+) -> np.ndarray:
+    """A view's normal map with its loose mask tinted green and outlined -> (tile, tile, 3) uint8 (white if absent)."""
     import cv2
 
-    from pipeline.body.geometry import vertex_normals
     from pipeline.stages.render import view_image
 
-    labels = np.asarray(result["labels"]).astype(np.int64)
-    panels_top: list[np.ndarray] = []
-    for name in ("front", "back"):
-        if name not in views:
-            panels_top.append(np.full((tile, tile, 3), 255, np.uint8))
-            continue
-        img = view_image(views[name]).astype(np.float32)
-        m = np.asarray(masks.get(name, np.zeros(img.shape[:2], bool)), dtype=bool)
-        green = np.array(LABEL_COLORS[GENERATED], dtype=np.float32)
-        img[m] = 0.45 * img[m] + 0.55 * green
-        img8 = img.astype(np.uint8)
-        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        lw = max(1, img8.shape[0] // 256)
-        cv2.drawContours(img8, contours, -1, (20, 110, 30), lw, cv2.LINE_AA)
-        img8 = _fit(img8, tile)
-        _label_text(img8, f"{name} + loose mask")
-        panels_top.append(img8)
-    uv = np.asarray(result["uv_labels"])
+    if name not in views:
+        return np.full((tile, tile, 3), 255, np.uint8)
+    img = view_image(views[name]).astype(np.float32)
+    m = np.asarray(masks.get(name, np.zeros(img.shape[:2], bool)), dtype=bool)
+    green = np.array(LABEL_COLORS[GENERATED], dtype=np.float32)
+    img[m] = 0.45 * img[m] + 0.55 * green
+    img8 = img.astype(np.uint8)
+    contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    lw = max(1, img8.shape[0] // 256)
+    cv2.drawContours(img8, contours, -1, (20, 110, 30), lw, cv2.LINE_AA)
+    img8 = _fit(img8, tile)
+    _label_text(img8, f"{name} + loose mask")
+    return img8
+
+
+def _uv_panel(uv: np.ndarray, tile: int) -> np.ndarray:
+    """The UV label image in the label colours -> (tile, tile, 3) uint8."""
     uv_rgb = np.full((*uv.shape, 3), 255, dtype=np.uint8)
     valid = uv != NO_POINT
     uv_rgb[valid] = LABEL_COLORS[uv[valid]]
     uv_rgb = _fit(uv_rgb, tile)
     _label_text(uv_rgb, "UV cut map")
-    panels_top.append(uv_rgb)
+    return uv_rgb
+
+
+def _body_point_panels(
+    labels: np.ndarray, body: Mapping[str, np.ndarray], posed_vertices: np.ndarray, tile: int
+) -> list[np.ndarray]:
+    """The posed body points coloured by label from the front, the back and the side -> 3 x (tile, tile, 3) uint8."""
+    from pipeline.body.geometry import vertex_normals
 
     posed = np.asarray(posed_vertices, dtype=np.float32)
     pts = posed_body_points(body, posed)
@@ -155,7 +172,7 @@ def cutmap_viz(
     nrm = normalize(barycentric_interpolate(vn, body["faces"], body["bp_face"], body["bp_bary"]).astype(np.float64))
     colors = LABEL_COLORS[labels]
     bounds = (pts.min(axis=0), pts.max(axis=0))
-    panels_bot: list[np.ndarray] = []
+    panels: list[np.ndarray] = []
     for name, fwd, rgt in (
         ("front", (0, 1, 0), (1, 0, 0)),
         ("back", (0, -1, 0), (-1, 0, 0)),
@@ -172,9 +189,15 @@ def cutmap_viz(
             bounds=bounds,
         )
         _label_text(img, f"body points: {name}")
-        panels_bot.append(img)
-    grid = np.concatenate([np.concatenate(panels_top, axis=1), np.concatenate(panels_bot, axis=1)], axis=0)
-    legend = np.full((28, grid.shape[1], 3), 255, dtype=np.uint8)
+        panels.append(img)
+    return panels
+
+
+def _legend(labels: np.ndarray, width: int, title: str) -> np.ndarray:
+    """A 28-pixel strip with the label colours, their point counts and the title -> (28, width, 3) uint8."""
+    import cv2
+
+    legend = np.full((28, width, 3), 255, dtype=np.uint8)
     counts = np.bincount(labels, minlength=3)
     x = 8
     for lab, name in enumerate(LABEL_NAMES):
@@ -184,4 +207,4 @@ def cutmap_viz(
         x += 30 + 9 * len(text)
     if title:
         cv2.putText(legend, title, (x + 10, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    return np.concatenate([grid, legend], axis=0)
+    return legend

@@ -27,8 +27,14 @@ def load_frame(art: Artifact, frame_id: int) -> dict[str, np.ndarray]:
     return load_npz(frame_path(art.path, frame_id))
 
 
-# One model per process: the parent builds it before the pool forks, so workers inherit it instead of rebuilding.
+# Per-process state of the per-frame jobs, set by `_init_worker` (the map's initializer): a forked worker inherits
+# it from the parent without a copy, a Ray worker receives it once per map (not once per frame).
 _WORKER: dict[str, Any] = {}
+
+
+def _init_worker(state: dict[str, Any]) -> None:
+    _WORKER.clear()
+    _WORKER.update(state)
 
 
 def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, dict[str, np.ndarray]]:
@@ -36,7 +42,7 @@ def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, dict[str, np.ndar
 
     fid, pose, seed = job
     w = _WORKER
-    return fid, build_frame(w["model"], w["body"], pose, w["garment"], w["n_scan"], seed)
+    return fid, build_frame(w["model"], w["body"], pose, w["garment"], w["n_scan"], seed, w["scan"])
 
 
 def run_frames(ctx: StageContext) -> dict[str, Any]:
@@ -67,13 +73,21 @@ def run_frames(ctx: StageContext) -> dict[str, Any]:
             # per-frame seed from (subject seed, frame id): independent of worker scheduling
             jobs.append((fid, pose, int(np.random.SeedSequence([p.frames.seed, fid]).generate_state(1)[0])))
             fid += 1
-    _WORKER.update(model=model, body=body, garment=garment, n_scan=p.frames.scan_points)
+    state = {"model": model, "body": body, "garment": garment, "n_scan": p.frames.scan_points, "scan": p.frames.scan}
     (ctx.out_dir / "frames").mkdir()
     clearances = {}
     sheet_frames = {}
     sheet_ids = set(np.linspace(0, len(jobs) - 1, min(8, len(jobs))).round().astype(int).tolist())
+    sim: dict[str, Any] = {}
     try:
-        for fid_, arrays in ctx.map(_frame_job, jobs):
+        if garment.mode == "simulated":  # cloth simulated through the sequences (pipeline.sources.demo.sim_stage)
+            from pipeline.sources.demo.sim_stage import simulated_frames
+
+            results, sim = simulated_frames(ctx, state, jobs, records)
+        else:
+            labels = [f"frame {j[0]}" for j in jobs]
+            results = ctx.map(_frame_job, jobs, _init_worker, (state,), labels=labels)
+        for fid_, arrays in results:
             save_npz(frame_path(ctx.out_dir, fid_), **arrays)
             clearances[fid_] = float(arrays["clearance"][0])
             if fid_ in sheet_ids:
@@ -84,6 +98,8 @@ def run_frames(ctx: StageContext) -> dict[str, Any]:
     canonical = min(train, key=lambda r: (r["canonical_distance"], r["id"]))["id"]
     for r in records:
         r["clearance"] = round(clearances[r["id"]], 6)
+        if r["id"] in sim.get("records", {}):
+            r["cloth_quality"] = sim["records"][r["id"]]
     write_json(ctx.out_dir / "index.json", {"frames": records, "canonical_frame": canonical, "source": "demo"})
     from pipeline.sources.demo.scan import frames_contact_sheet
 
@@ -93,6 +109,7 @@ def run_frames(ctx: StageContext) -> dict[str, Any]:
         "splits": {s: sum(r["split"] == s for r in records) for s in ("train", "test")},
         "canonical_frame": canonical,
         "min_clearance_m": round(min(clearances.values()), 6),
+        **sim.get("stats", {}),
     }
 
 
@@ -117,16 +134,19 @@ def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
     """ReSynth frames: every npz of <root>/<subject>/{train,test}; the split is the folder's."""
     from pipeline.sources.resynth.cutmap import load_cut_map
     from pipeline.sources.resynth.frames import resynth_index
+    from pipeline.sources.resynth.layout import resolve_layout
     from pipeline.stages.body import load_body
 
     spec = ctx.params.resynth
     body = load_body(ctx.inputs["body"])
     index = resynth_index(spec.root, spec.subject, n_vertices=len(body["canonical_vertices"]))
-    gt = load_cut_map(spec.cut_map, spec.subject, len(body["bp_face"])) if spec.cut_map else None
-    _WORKER.update(body=body, root=str(spec.root), gt=gt, canonical=index["canonical_frame"])
+    cut_map = resolve_layout(spec.root, spec.subject, spec.cut_map).cut_map  # named, or found beside the subjects
+    gt = load_cut_map(cut_map, spec.subject, len(body["bp_face"])) if cut_map is not None else None
+    state = {"body": body, "root": str(spec.root), "gt": gt, "canonical": index["canonical_frame"]}
     (ctx.out_dir / "frames").mkdir()
     try:
-        for fid, arrays in ctx.map(_resynth_job, index["frames"]):
+        labels = [f"frame {r['id']}" for r in index["frames"]]
+        for fid, arrays in ctx.map(_resynth_job, index["frames"], _init_worker, (state,), labels=labels):
             save_npz(frame_path(ctx.out_dir, fid), **arrays)
     finally:
         _WORKER.clear()
@@ -139,5 +159,6 @@ def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
     return {
         "frames": len(recs),
         "splits": {s: sum(r["split"] == s for r in recs) for s in ("train", "test")},
-        "canonical_frame": c,
+        "canonical_frame": c,  # the nearest-canonical train frame
+        "cut_map": str(cut_map) if cut_map is not None else None,
     }

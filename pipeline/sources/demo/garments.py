@@ -20,29 +20,45 @@ left). Construction, per frame:
    the exact winding-number signed distance of ``pipeline.body.sdf`` for every point within 1 cm) and push the grid out
    radially where it is below `clearance` + 1 mm; repeat.
 
-Near-body top (tank / t-shirt / bodice): the posed body's torso faces (and short sleeves) offset outward along
-the posed vertex normals by `top_offset`; the body faces it copies are hidden under it.
+The near-body top (tank / t-shirt / bodice) and the per-body garment rig live in ``pipeline.sources.demo.rig``, the
+clearance queries in ``pipeline.sources.demo.clearance``; this module re-exports them.
 """
 
 from __future__ import annotations
 
-import hashlib
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 from scipy.ndimage import gaussian_filter1d
 
-from pipeline.body.geometry import vertex_normals
 from pipeline.body.parts import Part
+from pipeline.sources.demo.clearance import CHECK_RADIUS, near_signed_distance, signed_distance_capped
+from pipeline.sources.demo.rig import GarmentRig, NearBodyTop, TopType, build_top, garment_rig, top_region
+from pipeline.sources.demo.simspec import SimSpec
+
+__all__ = [
+    "CHECK_RADIUS",
+    "GarmentRig",
+    "GarmentSpec",
+    "GarmentType",
+    "LooseGarment",
+    "NearBodyTop",
+    "TopType",
+    "build_loose_garment",
+    "build_top",
+    "garment_rig",
+    "near_signed_distance",
+    "signed_distance_capped",
+    "top_region",
+    "waist_ring",
+]
 
 GarmentType = Literal["skirt", "dress", "longdress"]
-TopType = Literal["none", "tank", "tshirt", "bodice"]
+GarmentMode = Literal["procedural", "simulated"]
 
 N_DIRECTIONS = 96  # support-function directions per level (outer polygon: < 0.2 mm from the hull at r = 0.3 m)
-CHECK_RADIUS = 0.02  # clearance checks read distances up to this (m); farther points read CHECK_RADIUS
 
 
 class GarmentSpec(BaseModel):
@@ -54,7 +70,8 @@ class GarmentSpec(BaseModel):
     (metres, reached towards the hem): radial folds. top: none | tank | tshirt | bodice. top_offset: distance of the
     top from the skin (m). ease: gap between the body's hull and the loose garment at the waist and hips (m).
     clearance: the minimum garment-body distance guaranteed (m). row_spacing (m), columns: grid resolution.
-    seed: fold phases and irregularity.
+    seed: fold phases and irregularity. mode: 'procedural' (a function of the current pose, built per frame) or
+    'simulated' (cloth simulated through the pose sequences: ``pipeline.sources.demo.simulate``, parameters `sim`).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -72,6 +89,19 @@ class GarmentSpec(BaseModel):
     row_spacing: float = Field(0.012, ge=0.004, le=0.05)
     columns: int = Field(128, ge=16, le=1024)
     seed: int = 0
+    mode: GarmentMode = "procedural"
+    sim: SimSpec = SimSpec()
+
+    @model_serializer(mode="wrap")
+    def _omit_procedural(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """The default mode and simulation settings are left out of dumps, so the frames keys of procedural
+        manifests stay as they were."""
+        data = handler(self)
+        if self.mode == "procedural":
+            data.pop("mode", None)
+        if self.sim == SimSpec():
+            data.pop("sim", None)
+        return data
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         # Short A-line skirt with a fitted t-shirt: loose.
@@ -90,158 +120,6 @@ class GarmentSpec(BaseModel):
         if kind not in cls.PRESETS:
             raise ValueError(f"unknown garment type {kind!r} (known: {', '.join(cls.PRESETS)})")
         return cls(type=kind, **cls.PRESETS[kind])  # type: ignore[arg-type]
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Per-body data (canonical landmarks, slice topology, top regions)
-
-
-@dataclass(frozen=True)
-class GarmentRig:
-    """What the garments need to know about a body topology, from its canonical arrays (see `garment_rig`).
-
-    faces: (F, 3) int32; vertex_parts: (V,) uint8; canonical: (V, 3) float32; slice_edges: (E, 2) int32 edges of the
-    faces the loose garment is fitted to (no arm, hand or head vertex); z_crotch, z_waist, z_ankle: canonical
-    heights (m) of the crotch, the natural waist and the ankles; arm_roots: (2, 3) canonical centres of the left/right
-    arm's boundary with the torso; arm_axes: (2, 3) unit directions down the upper arms; z_neck: lowest canonical
-    height of the head part.
-    """
-
-    faces: np.ndarray
-    vertex_parts: np.ndarray
-    canonical: np.ndarray
-    slice_edges: np.ndarray
-    z_crotch: float
-    z_waist: float
-    z_ankle: float
-    z_neck: float
-    arm_roots: np.ndarray
-    arm_axes: np.ndarray
-
-    def waist_z(self, spec: GarmentSpec) -> float:
-        """Canonical height of the garment's waist line."""
-        return self.z_crotch + spec.waist_height * (self.z_waist - self.z_crotch)
-
-    def drop(self, spec: GarmentSpec) -> float:
-        """Hem depth below the waist (m)."""
-        return spec.length * (self.waist_z(spec) - self.z_ankle)
-
-
-_RIG_CACHE: OrderedDict[str, GarmentRig] = OrderedDict()
-_TOP_CACHE: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
-
-
-def _arrays_key(canonical: np.ndarray, faces: np.ndarray, parts: np.ndarray) -> str:
-    h = hashlib.sha1()
-    for a in (canonical, faces, parts):
-        a = np.ascontiguousarray(a)
-        h.update(str(a.shape).encode() + a.dtype.str.encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def garment_rig(body_arrays: dict[str, np.ndarray]) -> GarmentRig:
-    """The GarmentRig of a body (memoised on the arrays' content). body_arrays needs canonical_vertices (V, 3),
-    faces (F, 3) and vertex_parts (V,) (the `body` artifact's arrays)."""
-    v = np.asarray(body_arrays["canonical_vertices"], dtype=np.float32)
-    f = np.asarray(body_arrays["faces"], dtype=np.int32)
-    parts = np.asarray(body_arrays["vertex_parts"], dtype=np.uint8)
-    key = _arrays_key(v, f, parts)
-    rig = _RIG_CACHE.get(key)
-    if rig is None:
-        rig = _build_rig(v, f, parts)
-        _RIG_CACHE[key] = rig
-        while len(_RIG_CACHE) > 8:
-            _RIG_CACHE.popitem(last=False)
-    return rig
-
-
-def _build_rig(v: np.ndarray, f: np.ndarray, parts: np.ndarray) -> GarmentRig:
-    arm_like = np.isin(parts, [Part.ARM_L, Part.ARM_R, Part.HAND_L, Part.HAND_R, Part.HEAD])
-    face_ok = ~arm_like[f].any(axis=1)
-    e = np.concatenate([f[face_ok][:, [0, 1]], f[face_ok][:, [1, 2]], f[face_ok][:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0).astype(np.int32)
-
-    torso = parts == Part.TORSO
-    mid = torso & (np.abs(v[:, 0]) < 0.03)
-    z_crotch = float(v[mid, 2].min()) if mid.any() else float(v[torso, 2].min())
-    feet = np.isin(parts, [Part.FOOT_L, Part.FOOT_R])
-    z_ankle = float(v[feet, 2].max())
-    head = parts == Part.HEAD
-    z_neck = float(v[head, 2].min())
-
-    # Natural waist: the narrowest torso level between the widest hip level and 20 cm below the neck.
-    trunk = np.isin(parts, [Part.TORSO, Part.UPPERLEG_L, Part.UPPERLEG_R])
-    zs = np.arange(z_crotch - 0.1, z_neck, 0.01)
-    width = np.array([_half_width(v, trunk, z) for z in zs])
-    width = np.where(np.isfinite(width), width, np.nan)
-    low = (zs >= z_crotch - 0.1) & (zs <= z_crotch + 0.15)
-    z_hip = float(zs[low][np.nanargmax(width[low])])
-    win = (zs >= z_hip + 0.1) & (zs <= z_neck - 0.2)
-    smooth = np.convolve(np.nan_to_num(width, nan=1.0), np.ones(5) / 5, mode="same")
-    z_waist = float(zs[win][np.argmin(smooth[win])]) if win.any() else z_hip + 0.25
-
-    roots, axes = [], []
-    for arm in (Part.ARM_L, Part.ARM_R):
-        a = parts == arm
-        # Arm vertices that share a face with a torso vertex: the arm's boundary ring.
-        fa = f[(a[f].any(axis=1)) & (torso[f].any(axis=1))]
-        ring = np.unique(fa[a[fa]])
-        root = v[ring].mean(axis=0)
-        near = a & (np.linalg.norm(v - root, axis=1) < 0.25)
-        d = v[near].mean(axis=0) - root
-        roots.append(root)
-        axes.append(d / np.linalg.norm(d))
-    return GarmentRig(
-        faces=f,
-        vertex_parts=parts,
-        canonical=v,
-        slice_edges=e,
-        z_crotch=z_crotch,
-        z_waist=z_waist,
-        z_ankle=z_ankle,
-        z_neck=z_neck,
-        arm_roots=np.stack(roots).astype(np.float32),
-        arm_axes=np.stack(axes).astype(np.float32),
-    )
-
-
-def _half_width(v: np.ndarray, mask: np.ndarray, z: float, band: float = 0.0125) -> float:
-    sel = mask & (np.abs(v[:, 2] - z) < band)
-    return float(np.abs(v[sel, 0]).max()) if sel.any() else float("nan")
-
-
-def top_region(rig: GarmentRig, top: TopType, waist_z: float) -> np.ndarray:
-    """Canonical vertices covered by the near-body top. -> (V,) bool.
-
-    The torso between 6 cm below the waist line (tucked under the loose garment) and a neckline (3 cm below the head
-    part at the back, deeper at the front); 'tank' leaves the shoulders bare (straps), 'bodice' covers them,
-    'tshirt' adds short sleeves (the first 13 cm of each upper arm).
-    """
-    key = (_arrays_key(rig.canonical, rig.faces, rig.vertex_parts), f"{top}:{waist_z:.6f}")
-    cached = _TOP_CACHE.get(key)
-    if cached is not None:
-        return cached
-    v, p = rig.canonical, rig.vertex_parts
-    if top == "none":
-        region = np.zeros(len(v), dtype=bool)
-    else:
-        front = np.clip(-(v[:, 1] - 0.0) / 0.08, 0.0, 1.0)  # 1 on the chest, 0 on the back
-        drop = {"tank": 0.07, "bodice": 0.06, "tshirt": 0.035}[top]
-        neck = rig.z_neck - 0.03 - drop * front
-        region = (p == Part.TORSO) & (v[:, 2] <= neck) & (v[:, 2] >= waist_z - 0.06)
-        if top == "tank":
-            strap = 0.55 * float(np.abs(rig.arm_roots[:, 0]).mean())
-            armpit = float(rig.arm_roots[:, 2].min()) - 0.03
-            region &= ~((np.abs(v[:, 0]) > strap) & (v[:, 2] > armpit))
-        if top == "tshirt":
-            for arm, root, axis in zip((Part.ARM_L, Part.ARM_R), rig.arm_roots, rig.arm_axes, strict=True):
-                s = (v - root) @ axis
-                region |= (p == arm) & (s < 0.13)
-    _TOP_CACHE[key] = region
-    while len(_TOP_CACHE) > 16:
-        _TOP_CACHE.popitem(last=False)
-    return region
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -433,6 +311,42 @@ def build_loose_garment(
     stay below the target only if the rounds run out: callers such as the random-pose rejection test it).
     """
     posed = np.asarray(posed_vertices, dtype=np.float32)
+    shape = _garment_shape(rig, posed, spec)
+    faces = _grid_faces(shape.rows, shape.cols)
+    verts, radii, inner, min_clear, pts, sdf = _push_out(rig, posed, spec, shape, faces, max_push_rounds)
+    return LooseGarment(
+        vertices=verts.astype(np.float32),
+        faces=faces,
+        rows=shape.rows,
+        cols=shape.cols,
+        z=shape.z.astype(np.float64),
+        centers=shape.centers.astype(np.float64),
+        radii=radii.astype(np.float64),
+        inner_radii=inner.astype(np.float64),
+        yaw=shape.yaw,
+        min_construction_clearance=min_clear,
+        checked_points=pts,
+        checked_sdf=sdf.astype(np.float32),
+    )
+
+
+@dataclass(frozen=True)
+class _Shape:
+    """Steps 1-4 of the construction: rows x cols grid; z (R,) row heights; centers (R, 2); radii (R, C); inner (C,)
+    the waistband's inner ring; u (C, 2) unit column directions; yaw (rad)."""
+
+    rows: int
+    cols: int
+    z: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
+    inner: np.ndarray
+    u: np.ndarray
+    yaw: float
+
+
+def _garment_shape(rig: GarmentRig, posed: np.ndarray, spec: GarmentSpec) -> _Shape:
+    """Cross-sections, ease, drape, smoothing, radial functions, folds and the waistband (steps 1-4)."""
     wz_c = rig.waist_z(spec)
     z_top = float(posed[waist_ring(rig, spec), 2].mean())
     drop = rig.drop(spec)
@@ -468,10 +382,21 @@ def build_loose_garment(
     # 4. Waistband: the inner ring, just outside the top (or the skin).
     inner = _radial(h_body[:1] + inner_margin, centers[:1], dirs, u)[0]
     inner = np.minimum(inner, radii[0] - 0.001)
-    z = z_top - depth
+    return _Shape(rows, cols, z_top - depth, centers, radii, inner, u, yaw)
 
-    faces = _grid_faces(rows, cols)
-    # 5. Clearance check and push-out.
+
+def _push_out(
+    rig: GarmentRig,
+    posed: np.ndarray,
+    spec: GarmentSpec,
+    shape: _Shape,
+    faces: np.ndarray,
+    max_push_rounds: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
+    """Step 5: clearance check at the vertices and triangle centroids, radial push-out where it falls short.
+    -> (vertices, radii, inner, min clearance, checked points (Q, 3) float32, their distances (Q,))."""
+    rows, cols, z, centers, u = shape.rows, shape.cols, shape.z, shape.centers, shape.u
+    radii, inner = shape.radii, shape.inner
     min_clear = np.inf
     pts = sdf = np.zeros((0,), np.float32)
     target = spec.clearance + 0.001
@@ -495,20 +420,7 @@ def build_loose_garment(
         radii = radii + grid_push
         inner = inner + push[n_grid : n_grid + cols]
         inner = np.minimum(inner, radii[0] - 0.001)
-    return LooseGarment(
-        vertices=verts.astype(np.float32),
-        faces=faces,
-        rows=rows,
-        cols=cols,
-        z=z.astype(np.float64),
-        centers=centers.astype(np.float64),
-        radii=radii.astype(np.float64),
-        inner_radii=inner.astype(np.float64),
-        yaw=yaw,
-        min_construction_clearance=min_clear,
-        checked_points=pts,
-        checked_sdf=sdf.astype(np.float32),
-    )
+    return verts, radii, inner, min_clear, pts, sdf
 
 
 def _grid_vertices(
@@ -536,120 +448,3 @@ def _grid_faces(rows: int, cols: int) -> np.ndarray:
     outer, outer_next = (rows + 1) * cols + jj, (rows + 1) * cols + (jj + 1) % cols
     band = np.concatenate([np.stack([inner, outer, inner_next], -1), np.stack([outer, outer_next, inner_next], -1)])
     return np.concatenate([strip, band]).astype(np.int32)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Fast near-surface signed distance
-
-
-_wp: Any = None
-_near_kernel: Any = None
-_near_cache: OrderedDict[str, Any] = OrderedDict()
-
-
-def _warp_near() -> Any:
-    """warp (quiet) and an unsigned closest-point kernel with a distance cap (far points exit the BVH early)."""
-    global _wp, _near_kernel
-    if _wp is None:
-        from pipeline.body.sdf import warp_module
-
-        wp = warp_module()  # imported and initialised quietly, once, by the SDF module
-
-        @wp.kernel
-        def near_kernel(
-            mesh: wp.uint64,
-            points: wp.array(dtype=wp.vec3),  # type: ignore[valid-type]
-            max_dist: float,
-            dist: wp.array(dtype=float),  # type: ignore[valid-type]
-        ):
-            tid = wp.tid()
-            p = points[tid]
-            q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
-            if q.result:
-                dist[tid] = q.sign * wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
-            else:
-                dist[tid] = max_dist
-
-        _wp, _near_kernel = wp, near_kernel
-    return _wp
-
-
-def signed_distance_capped(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cap: float) -> np.ndarray:
-    """Signed distance to a closed triangle mesh (negative inside), capped: points (N, 3), vertices (V, 3), faces
-    (F, 3) -> (N,) float32, `cap` for points farther than `cap`. Fast (the BVH query stops at the cap); the sign is
-    warp's angle-weighted pseudo-normal test, exact for a closed mesh away from self-intersections."""
-    wp = _warp_near()
-    f = np.ascontiguousarray(faces, dtype=np.int32)
-    v = np.ascontiguousarray(vertices, dtype=np.float32)
-    key = hashlib.sha1(f.tobytes()).hexdigest() + str(v.shape)
-    entry = _near_cache.get(key)
-    if entry is None:
-        pts_arr = wp.array(v, dtype=wp.vec3, device="cpu")
-        idx_arr = wp.array(f.reshape(-1), dtype=wp.int32, device="cpu")
-        entry = [wp.Mesh(points=pts_arr, indices=idx_arr), pts_arr, idx_arr, v.copy()]
-        _near_cache[key] = entry
-        while len(_near_cache) > 8:
-            _near_cache.popitem(last=False)
-    elif not np.array_equal(entry[3], v):
-        entry[1].numpy()[:] = v
-        entry[0].refit()
-        entry[3] = v.copy()
-    p = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
-    if len(p) == 0:
-        return np.zeros(0, np.float32)
-    out = wp.empty(len(p), dtype=float, device="cpu")
-    pts = wp.array(p, dtype=wp.vec3, device="cpu")
-    wp.launch(_near_kernel, dim=len(p), inputs=[entry[0].id, pts, float(cap)], outputs=[out], device="cpu")
-    return out.numpy().astype(np.float32)
-
-
-def near_signed_distance(
-    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, radius: float, exact_below: float = 0.01
-) -> np.ndarray:
-    """Signed distance (negative inside) for clearance checks: `radius` for points farther than `radius` from the
-    mesh, the pseudo-normal signed distance below it, and the exact winding-number signed distance of
-    ``pipeline.body.sdf`` wherever it is below `exact_below` (where a clearance decision is made).
-    points: (N, 3), vertices: (V, 3), faces: (F, 3) -> (N,) float32."""
-    from pipeline.body.sdf import signed_distance
-
-    d = signed_distance_capped(points, vertices, faces, radius)
-    near = d < exact_below
-    if near.any():
-        s, _ = signed_distance(np.asarray(points, np.float32)[near], vertices, faces)
-        d[near] = s
-    return d
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# The near-body top
-
-
-@dataclass(frozen=True)
-class NearBodyTop:
-    """vertices: (Vt, 3) float32 offset copies of the covered body vertices; faces: (Ft, 3) int32 (the covered body
-    faces, re-indexed; orientation kept, so normals point outward); body_faces: (Ft,) int32 ids of the body faces it
-    covers; region: (V,) bool covered body vertices."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    body_faces: np.ndarray
-    region: np.ndarray
-
-
-def build_top(
-    rig: GarmentRig, posed_vertices: np.ndarray, spec: GarmentSpec, normals: np.ndarray | None = None
-) -> NearBodyTop:
-    """The near-body top on one posed body: the covered faces offset by `top_offset` along the posed vertex
-    normals. posed_vertices: (V, 3); normals: (V, 3) unit posed vertex normals (default: computed from the mesh)."""
-    region = top_region(rig, spec.top, rig.waist_z(spec))
-    f = rig.faces
-    body_faces = np.flatnonzero(region[f].all(axis=1)).astype(np.int32)
-    if len(body_faces) == 0:
-        return NearBodyTop(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), body_faces, region)
-    used = np.unique(f[body_faces])
-    remap = np.full(len(region), -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    posed = np.asarray(posed_vertices, dtype=np.float32)
-    n = vertex_normals(posed, f) if normals is None else np.asarray(normals, dtype=np.float32)
-    verts = posed[used] + spec.top_offset * n[used]
-    return NearBodyTop(verts.astype(np.float32), remap[f[body_faces]].astype(np.int32), body_faces, region)

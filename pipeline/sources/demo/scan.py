@@ -31,6 +31,7 @@ from pipeline.sources.demo.garments import (
     garment_rig,
     near_signed_distance,
 )
+from pipeline.subject import ScanSpec
 
 LABEL_SKIN, LABEL_NEAR, LABEL_LOOSE = 0, 1, 2
 GT_UNCLOTHED, GT_DEFORMED, GT_GENERATED = 0, 1, 2
@@ -266,6 +267,7 @@ def build_frame(
     garment_spec: GarmentSpec | Mapping[str, Any],
     n_scan_points: int,
     seed: int,
+    scan_spec: ScanSpec | Mapping[str, Any] | None = None,
 ) -> dict[str, np.ndarray]:
     """Everything the `frames` stage stores for one demo frame (pure; the same inputs give identical arrays).
 
@@ -275,7 +277,8 @@ def build_frame(
     vertex_transforms (V, 4, 4) f32, scan_vertices (Vs, 3) f32, scan_faces (Fs, 3) i32, scan_face_label (Fs,) u8,
     scan_points (S, 3) f32, scan_normals (S, 3) f32, scan_label (S,) u8, bp_gt_label (N,) u8, clearance (1,) f32
     (the smallest loose-garment-to-body signed distance found, m, over its vertices, triangle centroids and the
-    loose scan points).
+    loose scan points). scan_spec (``pipeline.subject.ScanSpec``, default exact): 'fused' makes the scan
+    capture-like (``pipeline.sources.demo.capture``: one welded Poisson surface, scan labels carried over as GT).
     """
     spec = garment_spec if isinstance(garment_spec, GarmentSpec) else GarmentSpec.model_validate(dict(garment_spec))
     pose = np.asarray(pose_vec, dtype=np.float32)
@@ -290,8 +293,7 @@ def build_frame(
     else:
         normals = fast_vertex_normals(verts, faces)
     outfit = dress_body(rig, verts, spec, normals)
-    scan = assemble_scan(verts, faces, outfit.top, outfit.garment)
-    samples = sample_scan(scan, int(n_scan_points), seed)
+    scan_arrays = _scan_arrays(verts, faces, outfit, int(n_scan_points), seed, scan_spec)
     labels = body_point_labels(
         verts,
         faces,
@@ -301,7 +303,7 @@ def build_frame(
         outfit.top,
         outfit.garment,
     )
-    loose_pts = samples.points[samples.label == LABEL_LOOSE]
+    loose_pts = scan_arrays["scan_points"][scan_arrays["scan_label"] == LABEL_LOOSE]
     clear = float(outfit.garment.checked_sdf.min())
     if len(loose_pts):
         clear = min(clear, float(near_signed_distance(loose_pts, verts, faces, CHECK_RADIUS).min()))
@@ -309,16 +311,43 @@ def build_frame(
         "pose": pose,
         "posed_vertices": verts,
         "vertex_transforms": transforms,
+        **scan_arrays,
+        "bp_gt_label": labels,
+        "clearance": np.array([clear], dtype=np.float32),
+    }
+    return {k: np.ascontiguousarray(out[k], dtype=FRAME_ARRAYS[k][0]) for k in FRAME_KEYS}
+
+
+def _scan_arrays(
+    verts: np.ndarray,
+    faces: np.ndarray,
+    outfit: Outfit,
+    n_points: int,
+    seed: int,
+    scan_spec: ScanSpec | Mapping[str, Any] | None,
+) -> dict[str, np.ndarray]:
+    """The scan_* arrays of a frame: the exact outer surface (separate meshes, labels per face) or a fused capture."""
+    spec = scan_spec if isinstance(scan_spec, ScanSpec) else ScanSpec.model_validate(dict(scan_spec or {}))
+    if spec.mode == "fused":
+        from pipeline.sources.demo.capture import Surface, fused_scan
+
+        surfaces = [
+            Surface(verts, faces, LABEL_SKIN),
+            Surface(outfit.top.vertices, outfit.top.faces, LABEL_NEAR),
+            Surface(outfit.garment.vertices, outfit.garment.faces, LABEL_LOOSE),
+        ]
+        fused = fused_scan(surfaces, spec, n_points, seed)
+        return {k: v for k, v in fused.items() if k.startswith("scan_")}
+    scan = assemble_scan(verts, faces, outfit.top, outfit.garment)
+    samples = sample_scan(scan, n_points, seed)
+    return {
         "scan_vertices": scan.vertices,
         "scan_faces": scan.faces,
         "scan_face_label": scan.face_label,
         "scan_points": samples.points,
         "scan_normals": samples.normals,
         "scan_label": samples.label,
-        "bp_gt_label": labels,
-        "clearance": np.array([clear], dtype=np.float32),
     }
-    return {k: np.ascontiguousarray(out[k], dtype=FRAME_ARRAYS[k][0]) for k in FRAME_KEYS}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -348,63 +377,66 @@ def frames_contact_sheet(
         raise ValueError(f"frames_contact_sheet: color must be 'normal' or 'label', got {color!r}")
     pick = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), max_frames)).round().astype(int))
     chosen = [frames[i] for i in pick]
-
-    def has_mesh(f: Mapping[str, np.ndarray]) -> bool:
-        return "scan_faces" in f and len(f["scan_faces"]) > 0
-
-    def geometry_of(f: Mapping[str, np.ndarray]) -> np.ndarray:
-        return np.asarray(f["scan_vertices"] if has_mesh(f) else f["scan_points"])
-
-    lo = np.min([geometry_of(f).min(axis=0) for f in chosen], axis=0)
-    hi = np.max([geometry_of(f).max(axis=0) for f in chosen], axis=0)
+    lo = np.min([_sheet_geometry(f).min(axis=0) for f in chosen], axis=0)
+    hi = np.max([_sheet_geometry(f).max(axis=0) for f in chosen], axis=0)
     ext = hi - lo
     width = max(int(np.ceil(height * ext[0] / max(ext[2], 1e-6))), 8)
-    tiles: list[list[np.ndarray]] = [[], []]
-    for f in chosen:
-        for row, view in enumerate(("front", "back")):
-            cam = ortho_camera(lo, hi, view, height, width, pad=0.03)  # type: ignore[arg-type]
-            img = np.full((height, width, 3), 255, dtype=np.uint8)
-            if has_mesh(f):
-                hits = ray_cast(f["scan_vertices"], f["scan_faces"], cam)
-                m = hits.mask
-                n = hits.normal[m]
-                lab = f["scan_face_label"][hits.face[m]] if color == "label" else None
-                rows_cols = None
-            else:
-                pts = np.asarray(f["scan_points"], dtype=np.float64)
-                rc = cam.project(pts)
-                ok = (rc[:, 0] >= 0) & (rc[:, 0] < height) & (rc[:, 1] >= 0) & (rc[:, 1] < width)
-                depth = cam.direction_y * (pts[:, 1] - cam.origin_y)
-                idx = np.flatnonzero(ok)
-                pix = rc[idx, 0] * width + rc[idx, 1]
-                order = np.lexsort((depth[idx], pix))
-                first = np.r_[True, pix[order][1:] != pix[order][:-1]]
-                sel = idx[order[first]]
-                rows_cols = rc[sel]
-                n = np.asarray(f["scan_normals"], dtype=np.float32)[sel]
-                lab = np.asarray(f["scan_label"])[sel] if color == "label" else None
-                m = None
-            if color == "normal":  # camera-space normals, as the render stage shows them (front and back alike)
-                from pipeline.stages.render import camera_space_normals
-
-                col = np.clip(camera_space_normals(n, cam) * 127.5 + 128.0, 0, 255).astype(np.uint8)
-            else:
-                assert lab is not None
-                col = np.clip(LABEL_COLORS[lab] * (0.3 + 0.7 * np.abs(n[:, 1:2])), 0, 255).astype(np.uint8)
-            if m is not None:
-                img[m] = col
-            else:
-                assert rows_cols is not None
-                img[rows_cols[:, 0], rows_cols[:, 1]] = col
-            tiles[row].append(img)
     white_v = np.full((height, gap, 3), 255, dtype=np.uint8)
     rows = []
-    for r in tiles:
+    for view in ("front", "back"):
         parts: list[np.ndarray] = []
-        for i, t in enumerate(r):
+        for i, f in enumerate(chosen):
             if i:
                 parts.append(white_v)
-            parts.append(t)
+            cam = ortho_camera(lo, hi, view, height, width, pad=0.03)  # type: ignore[arg-type]
+            parts.append(_sheet_tile(f, cam, color))
         rows.append(np.concatenate(parts, axis=1))
     white_h = np.full((gap, rows[0].shape[1], 3), 255, dtype=np.uint8)
     return np.concatenate([rows[0], white_h, rows[1]], axis=0)
+
+
+def _has_mesh(f: Mapping[str, np.ndarray]) -> bool:
+    return "scan_faces" in f and len(f["scan_faces"]) > 0
+
+
+def _sheet_geometry(f: Mapping[str, np.ndarray]) -> np.ndarray:
+    return np.asarray(f["scan_vertices"] if _has_mesh(f) else f["scan_points"])
+
+
+def _sheet_tile(f: Mapping[str, np.ndarray], cam: Any, color: str) -> np.ndarray:
+    """One frame seen by one orthographic camera: ray-cast mesh or z-buffered points -> (H, W, 3) uint8 on white."""
+    height, width = cam.height, cam.width
+    img = np.full((height, width, 3), 255, dtype=np.uint8)
+    if _has_mesh(f):
+        hits = ray_cast(f["scan_vertices"], f["scan_faces"], cam)
+        m = hits.mask
+        n = hits.normal[m]
+        lab = f["scan_face_label"][hits.face[m]] if color == "label" else None
+        rows_cols = None
+    else:
+        pts = np.asarray(f["scan_points"], dtype=np.float64)
+        rc = cam.project(pts)
+        ok = (rc[:, 0] >= 0) & (rc[:, 0] < height) & (rc[:, 1] >= 0) & (rc[:, 1] < width)
+        depth = cam.direction_y * (pts[:, 1] - cam.origin_y)
+        idx = np.flatnonzero(ok)
+        pix = rc[idx, 0] * width + rc[idx, 1]
+        order = np.lexsort((depth[idx], pix))
+        first = np.r_[True, pix[order][1:] != pix[order][:-1]]
+        sel = idx[order[first]]
+        rows_cols = rc[sel]
+        n = np.asarray(f["scan_normals"], dtype=np.float32)[sel]
+        lab = np.asarray(f["scan_label"])[sel] if color == "label" else None
+        m = None
+    if color == "normal":  # camera-space normals, as the render stage shows them (front and back alike)
+        from pipeline.stages.render import camera_space_normals
+
+        col = np.clip(camera_space_normals(n, cam) * 127.5 + 128.0, 0, 255).astype(np.uint8)
+    else:
+        assert lab is not None
+        col = np.clip(LABEL_COLORS[lab] * (0.3 + 0.7 * np.abs(n[:, 1:2])), 0, 255).astype(np.uint8)
+    if m is not None:
+        img[m] = col
+    else:
+        assert rows_cols is not None
+        img[rows_cols[:, 0], rows_cols[:, 1]] = col
+    return img

@@ -3,26 +3,36 @@ SMPL-X model file, turned into the arrays of our `body` and `frames` artifacts.
 
 Nothing here is redistributable, so nothing is shipped: the user points the manifest at the files
 (``resynth.root``, ``resynth.uv_assets``, ``resynth.cut_map``, ``body.model_path``) and these loaders read them in
-their published formats (REFERENCE.md section 2). Every problem with a user file is a one-line ``FreeclothError``
-naming the file and the field (and the expected shape where there is one).
+their published formats (REFERENCE.md section 2), in the folder layouts of POP's or FreeCloth's README
+(``layout``). Every problem with a user file is a one-line ``FreeclothError`` naming the file and the field (and the
+expected shape where there is one).
 
 Files read
 ----------
-- UV assets folder: ``uv_mask256_with_faceid_smplx.npy`` (R, R) int (-1 background, else SMPL-X face id),
-  ``bary_coords_smplx_uv256.npy`` (R*R, 3) float, pixel-major (row, then col), ``smplx_faces.npy`` (F, 3) int.
-  R = 256 for the real assets (47,911 valid pixels over 12,543 of the 20,908 faces); any square R is accepted.
+- UV assets (``layout.find_uv_files``): ``uv_mask{R}_with_faceid_smplx.npy`` (R, R) int (-1 background, else
+  SMPL-X face id), ``bary_coords_smplx_uv{R}.npy`` (R*R, 3) float, pixel-major (row, then col), and the faces
+  ``smplx_faces.npy`` (F, 3) int (POP) or, without it, the SMPL-X model's ``f`` (FreeCloth); when both exist they
+  must be equal. R = body.uv_resolution, 256 for the real assets (47,911 valid pixels over 12,543 of the 20,908
+  faces; POP's and FreeCloth's 256 rasters are byte-identical).
 - SMPL-X model file ``SMPLX_NEUTRAL.npz`` (or a folder holding it, or ``smplx/SMPLX_NEUTRAL.npz`` below it):
   ``v_template`` (V, 3), ``f`` (F, 3), ``weights`` (V, 55) are required; ``kintree_table`` (2, 55), ``vt`` (T, 2)
   and ``ft`` (F, 3) are read when present. Nothing else (``shapedirs``, ``posedirs``, ``J_regressor``, the pickled
   ``joint2num``/``part2num``) is touched, and the npz is opened with ``allow_pickle=False``. No ``smplx`` package.
-- ``<root>/minimal_body_shape/<subject>.obj`` (FreeCloth's per-subject canonical body, V vertices): when present its
-  vertices replace ``v_template`` as the canonical body (only the ``v`` lines are read, in file order).
-- Frames: ``<root>/<subject>/{train,test}/<subject>*.npz`` with ``body_verts`` (V, 3), ``vtransf`` (V, 3, 3) or
+- ``minimal_body_shape/<subject>.obj`` (FreeCloth's per-subject canonical body, V vertices; searched as
+  ``layout.resolve_layout`` says): its vertices are the canonical body (only the ``v`` lines are read, in file
+  order). Missing, it is an error unless the manifest says ``resynth.canonical: template`` (then ``v_template``).
+- Frames: ``<subject folder>/{train,test}/<subject>*.npz`` with ``body_verts`` (V, 3), ``vtransf`` (V, 3, 3) or
   (V, 4, 4) (the [:3, :3] block is used), ``scan_pc`` (S, 3), ``scan_n`` (S, 3), ``scan_name`` (optional string);
   ``posmap256``/``posmap128`` are not needed and not read. Everything is cast to float32.
-- ``cut_map.pkl`` (FreeCloth: {subject: (N,) labels 0 unclothed / 1 deformed / 2 generated}) only when the
-  manifest names it; it is unpickled by a restricted unpickler that resolves nothing but numpy's array/scalar
-  reconstruction (a pickle naming any other callable is refused, never executed).
+- ``cut_map.pkl`` (FreeCloth: {subject: (N,) labels 0 unclothed / 1 deformed / 2 generated}), named by the
+  manifest or found beside the subject folders; it is unpickled by a restricted unpickler that resolves nothing but
+  numpy's array/scalar reconstruction (a pickle naming any other callable is refused, never executed).
+
+Choices (each named in the manifest, recorded in the body artifact's stats, printed by ``subjects --check``)
+----------------------------------------------------------------------------------------------------------
+resynth.canonical 'subject' (default) | 'template'; body.normals 'face' (default for ReSynth: FreeCloth's face
+normals) | 'vertex'; resynth.part_rule 'skirt' (default: SkiRT's merge of joints > 21 before the argmax) |
+'dominant' (``pipeline.body.smplx.smplx_vertex_parts``).
 
 Body points and corner UVs
 --------------------------
@@ -50,27 +60,28 @@ labels); bp_gt_label (N,) uint8 from the cut map, else all 255; clearance (1,) f
 scan_vertices (Vs, 3) float32, scan_faces (Fs, 3) int32, scan_face_label (Fs,) uint8 all 255: the screened-Poisson
 mesh of the scan points when ``with_mesh`` (only the near-canonical frame needs it), else empty (0, 3)/(0,) arrays.
 
-The near-canonical frame is the one with the smallest ``rotation_distance(vtransf)``: the mean over vertices of the
-rotation angle of vtransf_i against the identity (radians; invariant under the axis change).
+The near-canonical frame is the train frame with the smallest ``rotation_distance(vtransf)``: the mean over vertices
+of the rotation angle of vtransf_i against the identity (radians; invariant under the axis change).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pipeline.body.arrays import body_arrays
-from pipeline.body.points import BodyPoints, pixel_centers_uv
-from pipeline.body.smplx import SmplxModel, axes_points, load_obj_vertices, load_smplx_model
+from pipeline.body.parts import point_parts
+from pipeline.body.points import BodyPoints, NormalKind, pixel_centers_uv
+from pipeline.body.smplx import PartRule, SmplxModel, axes_points, load_obj_vertices, load_smplx_model
 from pipeline.errors import FreeclothError
-from pipeline.sources.resynth.frames import minimal_body_shape_path
+from pipeline.sources.resynth.layout import FACES_FILE, Canonical, find_uv_files, resolve_layout, uv_file_names
 from pipeline.userfiles import check_array, load_npy
 
-UV_MASK_FILE = "uv_mask256_with_faceid_smplx.npy"
-UV_BARY_FILE = "bary_coords_smplx_uv256.npy"
-UV_FACES_FILE = "smplx_faces.npy"
+UV_MASK_FILE, UV_BARY_FILE = uv_file_names(256)
+UV_FACES_FILE = FACES_FILE
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -81,15 +92,21 @@ UV_FACES_FILE = "smplx_faces.npy"
 class UVAssets:
     """The POP/FreeCloth UV assets.
 
-    faces: (F, 3) int32 SMPL-X faces (``smplx_faces.npy``); face_image: (R, R) int32, -1 background else face id;
-    points: the body points, one per valid pixel in pixel-major order (face (N,) int32, bary (N, 3) float32,
-    pixel (N, 2) int32 (row, col)); folder: where they were read.
+    faces: (F, 3) int32 SMPL-X faces (``smplx_faces.npy``, or the model's ``f``); face_image: (R, R) int32, -1
+    background else face id; points: the body points, one per valid pixel in pixel-major order (face (N,) int32,
+    bary (N, 3) float32, pixel (N, 2) int32 (row, col)); folder: resynth.uv_assets; mask_path, bary_path: the
+    raster files read; faces_path: the faces file, or the model file whose ``f`` was taken; layout: 'pop' |
+    'freecloth'.
     """
 
     faces: np.ndarray
     face_image: np.ndarray
     points: BodyPoints
     folder: Path
+    mask_path: Path
+    bary_path: Path
+    faces_path: Path
+    layout: str
 
     @property
     def resolution(self) -> int:
@@ -97,40 +114,43 @@ class UVAssets:
 
 
 def uv_body_points(
-    face_image: np.ndarray, bary: np.ndarray, n_faces: int, source: Path | str = "uv assets"
+    face_image: np.ndarray,
+    bary: np.ndarray,
+    n_faces: int,
+    mask_path: Path | str = UV_MASK_FILE,
+    bary_path: Path | str = UV_BARY_FILE,
 ) -> BodyPoints:
     """Body points from POP's UV rasters.
 
     face_image: (R, R) int, -1 background else face id in [0, n_faces); bary: (R*R, 3) float barycentrics,
     pixel-major (row * R + col). Returns BodyPoints over the valid pixels in pixel-major order (the order FreeCloth's
     ``cut_map.pkl`` labels use): face (N,) int32, bary (N, 3) float32 (clamped to >= 0 and renormalised), pixel
-    (N, 2) int32 (row, col), resolution R. `source` names the folder in error messages.
+    (N, 2) int32 (row, col), resolution R. mask_path / bary_path name the files in error messages.
     """
-    src = Path(source)
+    mp, bpth = Path(mask_path), Path(bary_path)
     img = np.asarray(face_image)
     b = np.asarray(bary)
     res = int(img.shape[0]) if img.ndim == 2 else 0
-    check_array(img, src / UV_MASK_FILE, "face ids", (res, res), "i", "(R, R) e.g. (256, 256)")
+    check_array(img, mp, "face ids", (res, res), "i", "(R, R) e.g. (256, 256)")
     if res == 0:
-        raise FreeclothError(f"{src / UV_MASK_FILE}: face ids: expected (R, R) e.g. (256, 256) int, got {img.shape}")
-    check_array(b, src / UV_BARY_FILE, "barycentrics", (res * res, 3), "f", f"({res * res}, 3) (R*R, 3)")
+        raise FreeclothError(f"{mp}: face ids: expected (R, R) e.g. (256, 256) int, got {img.shape}")
+    check_array(b, bpth, "barycentrics", (res * res, 3), "f", f"({res * res}, 3) (R*R, 3)")
     flat = img.reshape(-1).astype(np.int64)
     bad = (flat < -1) | (flat >= n_faces)
     if bad.any():
         raise FreeclothError(
-            f"{src / UV_MASK_FILE}: face ids: value {int(flat[bad][0])} outside [-1, {n_faces}) "
-            f"({UV_FACES_FILE} has {n_faces} faces)"
+            f"{mp}: face ids: value {int(flat[bad][0])} outside [-1, {n_faces}) (the faces have {n_faces} rows)"
         )
     idx = np.flatnonzero(flat >= 0)
     if len(idx) == 0:
-        raise FreeclothError(f"{src / UV_MASK_FILE}: face ids: no valid pixel (all -1)")
+        raise FreeclothError(f"{mp}: face ids: no valid pixel (all -1)")
     w = b[idx].astype(np.float64)
     if not np.all(np.isfinite(w)):
-        raise FreeclothError(f"{src / UV_BARY_FILE}: barycentrics: NaN or infinite at a valid pixel")
+        raise FreeclothError(f"{bpth}: barycentrics: NaN or infinite at a valid pixel")
     w = np.clip(w, 0.0, None)
     s = w.sum(axis=1, keepdims=True)
     if np.any(s <= 1e-8):
-        raise FreeclothError(f"{src / UV_BARY_FILE}: barycentrics: all-zero row at a valid pixel")
+        raise FreeclothError(f"{bpth}: barycentrics: all-zero row at a valid pixel")
     w /= s
     return BodyPoints(
         face=flat[idx].astype(np.int32),
@@ -140,32 +160,55 @@ def uv_body_points(
     )
 
 
-def load_uv_assets(folder: Path | str, resolution: int | None = None) -> UVAssets:
-    """Read the three UV asset files from `folder` (see the module docstring) and build the body points.
-
-    resolution: when given, the raster must be resolution x resolution (the body spec's uv_resolution).
-    Real SMPL-X assets give N = 47,911 points. Errors name the file and the expected shape.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FreeclothError(f"{folder}: UV assets folder not found (resynth.uv_assets)")
-    faces = load_npy(folder / UV_FACES_FILE)
-    check_array(faces, folder / UV_FACES_FILE, "faces", (None, 3), "i", "(F, 3) e.g. (20908, 3)")
+def _faces_of(path: Path, faces: np.ndarray) -> np.ndarray:
+    check_array(faces, path, "faces", (None, 3), "i", "(F, 3) e.g. (20908, 3)")
     if len(faces) == 0 or faces.min() < 0:
-        raise FreeclothError(f"{folder / UV_FACES_FILE}: faces: empty or negative vertex index")
-    mask = load_npy(folder / UV_MASK_FILE)
-    if resolution is not None and mask.shape != (resolution, resolution):
+        raise FreeclothError(f"{path}: faces: empty or negative vertex index")
+    return np.ascontiguousarray(faces, dtype=np.int32)
+
+
+def load_uv_assets(folder: Path | str, resolution: int = 256, model: SmplxModel | None = None) -> UVAssets:
+    """Read the UV assets from `folder` in POP's or FreeCloth's layout (``layout.find_uv_files``) and build the
+    body points.
+
+    resolution: the raster side R (body.uv_resolution): the file names carry it and the raster must be R x R.
+    model: the SMPL-X model; its ``f`` are the faces when the folder has no ``smplx_faces.npy`` (FreeCloth's
+    layout) and must equal that file when both exist. Real SMPL-X assets give N = 47,911 points. Errors name the
+    file and the expected shape.
+    """
+    files = find_uv_files(folder, resolution)
+    if files.faces is not None:
+        faces = _faces_of(files.faces, load_npy(files.faces))
+        faces_path = files.faces
+        if model is not None and not np.array_equal(faces, model.faces):
+            raise FreeclothError(
+                f"{files.faces}: faces: differ from f of {model.path} ({len(faces)} vs {len(model.faces)} rows): "
+                "the UV face ids must refer to the model's faces"
+            )
+    elif model is not None:
+        faces, faces_path = model.faces, model.path
+    else:
         raise FreeclothError(
-            f"{folder / UV_MASK_FILE}: face ids: expected ({resolution}, {resolution}) int (body.uv_resolution), "
+            f"{files.folder}: no {FACES_FILE} (FreeCloth's layout takes the faces from the SMPL-X model: "
+            "body.model_path)"
+        )
+    mask = load_npy(files.mask)
+    if mask.shape != (resolution, resolution):
+        raise FreeclothError(
+            f"{files.mask}: face ids: expected ({resolution}, {resolution}) int (body.uv_resolution), "
             f"got {mask.dtype} {mask.shape}"
         )
-    bary = load_npy(folder / UV_BARY_FILE)
-    bp = uv_body_points(mask, bary, len(faces), folder)
+    bary = load_npy(files.bary)
+    bp = uv_body_points(mask, bary, len(faces), files.mask, files.bary)
     return UVAssets(
         faces=np.ascontiguousarray(faces, dtype=np.int32),
         face_image=np.ascontiguousarray(mask, dtype=np.int32),
         points=bp,
-        folder=folder,
+        folder=files.folder,
+        mask_path=files.mask,
+        bary_path=files.bary,
+        faces_path=faces_path,
+        layout=files.layout,
     )
 
 
@@ -272,32 +315,36 @@ def body_arrays_from_smplx(
     uv: UVAssets,
     canonical_vertices: np.ndarray | None = None,
     to_freecloth_axes: bool = True,
+    normals: NormalKind = "face",
+    part_rule: PartRule = "skirt",
 ) -> dict[str, np.ndarray]:
     """The `body` artifact's arrays (exactly ``pipeline.body.arrays.BODY_KEYS`` and dtypes) for an SMPL-X body whose
     body points come from POP's UV assets (not from rasterising its UVs).
 
     model: the SMPL-X model file; uv: the UV assets (their faces are the body's faces: the face ids refer to them);
     canonical_vertices: (V, 3) the subject's canonical body (minimal_body_shape), default model.v_template (both in
-    SMPL-X axes; mapped to freecloth axes when `to_freecloth_axes`). corner_uvs (F, 3, 2) are the file's vt[ft]
-    (v flipped to match the raster when needed) when its faces equal the assets', else `corner_uvs_from_raster`.
+    SMPL-X axes; mapped to freecloth axes when `to_freecloth_axes`); normals: bp_normal as FreeCloth's face normals
+    ('face') or interpolated vertex normals ('vertex'); part_rule: ``smplx_vertex_parts``'s rule. corner_uvs
+    (F, 3, 2) are the file's vt[ft] (v flipped to match the raster when needed) when its faces equal the assets',
+    else `corner_uvs_from_raster`.
     """
     faces = np.asarray(uv.faces, dtype=np.int32)
     n_v = model.n_vertices
     if int(faces.max()) >= n_v:
         raise FreeclothError(
-            f"{uv.folder / UV_FACES_FILE}: faces: vertex index {int(faces.max())} >= {n_v} vertices of {model.path}"
+            f"{uv.faces_path}: faces: vertex index {int(faces.max())} >= {n_v} vertices of {model.path}"
         )
     cano = model.v_template if canonical_vertices is None else np.asarray(canonical_vertices)
     if cano.shape != (n_v, 3):
         raise ValueError(f"body_arrays_from_smplx: canonical_vertices must be ({n_v}, 3), got {cano.shape}")
     verts = axes_points(cano, to_freecloth_axes).astype(np.float32)
     bp = uv.points
-    parts = model.vertex_parts()
+    parts = model.vertex_parts(part_rule)
     if model.corner_uvs is not None and model.faces.shape == faces.shape and np.array_equal(model.faces, faces):
         corner_uvs = orient_corner_uvs(model.corner_uvs, bp)
     else:
         corner_uvs = corner_uvs_from_raster(faces, bp)
-    return body_arrays(verts, faces, corner_uvs, parts, bp)
+    return body_arrays(verts, faces, corner_uvs, parts, bp, normals)
 
 
 def resynth_body_arrays(
@@ -305,17 +352,76 @@ def resynth_body_arrays(
     subject: str,
     uv_assets: Path | str,
     model_path: Path | str,
-    resolution: int | None = 256,
+    resolution: int = 256,
     to_freecloth_axes: bool = True,
+    canonical: Canonical = "subject",
+    normals: NormalKind = "face",
+    part_rule: PartRule = "skirt",
 ) -> dict[str, np.ndarray]:
-    """The `body` stage for source 'resynth': read the SMPL-X model file, the UV assets and, when present,
-    ``<root>/minimal_body_shape/<subject>.obj``; return `body_arrays_from_smplx` (exactly BODY_KEYS).
+    """The `body` stage for source 'resynth' (`resynth_body` without the choices record)."""
+    return _resynth_body(
+        root, subject, uv_assets, model_path, resolution, to_freecloth_axes, canonical, normals, part_rule
+    )[0]
 
-    root/subject/uv_assets: the manifest's resynth section; model_path: body.model_path; resolution: body.uv_resolution
-    (the raster must match; None skips the check).
-    """
+
+def _resynth_body(
+    root: Path | str,
+    subject: str,
+    uv_assets: Path | str,
+    model_path: Path | str,
+    resolution: int,
+    to_freecloth_axes: bool,
+    canonical: Canonical,
+    normals: NormalKind,
+    part_rule: PartRule,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     model = load_smplx_model(model_path)
-    uv = load_uv_assets(uv_assets, resolution)
-    obj = minimal_body_shape_path(root, subject)
-    cano = load_obj_vertices(obj, model.n_vertices) if obj.is_file() else None
-    return body_arrays_from_smplx(model, uv, cano, to_freecloth_axes)
+    uv = load_uv_assets(uv_assets, resolution, model)
+    obj = resolve_layout(root, subject).canonical_body(canonical)
+    cano = load_obj_vertices(obj, model.n_vertices) if obj is not None else None
+    arrays = body_arrays_from_smplx(model, uv, cano, to_freecloth_axes, normals, part_rule)
+    other: PartRule = "dominant" if part_rule == "skirt" else "skirt"
+    alt = model.vertex_parts(other)
+    changed = int(np.sum(point_parts(alt, arrays["faces"], arrays["bp_face"], arrays["bp_bary"]) != arrays["bp_part"]))
+    choices = {
+        "canonical": canonical,
+        "canonical_file": str(obj) if obj is not None else f"{model.path} (v_template)",
+        "normals": normals,
+        "part_rule": part_rule,
+        f"body_points_differing_under_{other}": changed,
+        "uv_layout": uv.layout,
+        "faces_from": str(uv.faces_path),
+    }
+    return arrays, choices
+
+
+def choice_notes(choices: dict[str, Any]) -> list[str]:
+    """The lines the CLI prints for the choices of `resynth_body` (each with the manifest key that changes it)."""
+    other = "dominant" if choices["part_rule"] == "skirt" else "skirt"
+    return [
+        f"canonical body: {choices['canonical_file']} [resynth.canonical: {choices['canonical']}]",
+        f"normals: {choices['normals']} [body.normals]; part rule: {choices['part_rule']} [resynth.part_rule], "
+        f"{choices[f'body_points_differing_under_{other}']} body points would differ under '{other}'",
+        f"UV assets: {choices['uv_layout']} layout, faces from {choices['faces_from']}",
+    ]
+
+
+def resynth_body(resynth: Any, body: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The `body` stage for source 'resynth': (arrays, choices) from the manifest's resynth and body sections.
+
+    Reads the SMPL-X model file (body.model_path), the UV assets (resynth.uv_assets, R = body.uv_resolution) and the
+    subject's canonical body (resynth.canonical); returns `body_arrays_from_smplx` (exactly BODY_KEYS) with the
+    choices made (canonical and its file, normals, part rule and how many body points the other rule labels
+    differently, UV layout, where the faces came from), recorded in the artifact's stats (`choice_notes` prints them).
+    """
+    return _resynth_body(
+        resynth.root,
+        resynth.subject,
+        resynth.uv_assets,
+        body.model_path,
+        body.uv_resolution,
+        True,
+        resynth.canonical,
+        body.normals or "face",
+        resynth.part_rule,
+    )

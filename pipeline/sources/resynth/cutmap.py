@@ -53,9 +53,10 @@ def load_cut_map(path: Path | str, subject: str, n_points: int | None = None) ->
     except FileNotFoundError:
         raise FreeclothError(f"{path}: file not found (resynth.cut_map)") from None
     except pickle.UnpicklingError as e:
-        raise FreeclothError(f"{path}: not a plain numpy pickle ({e})") from None
-    except (EOFError, ValueError, TypeError, AttributeError, ImportError, IndexError, KeyError) as e:
-        raise FreeclothError(f"{path}: unreadable pickle ({type(e).__name__}: {e})") from None
+        raise FreeclothError(f"{path}: not a plain numpy pickle ({' '.join(str(e).split())})") from None
+    except Exception as e:  # a damaged pickle fails in many ways (EOF, MemoryError, LookupError, ...): the file's fault
+        why = " ".join(str(e).split())[:200]
+        raise FreeclothError(f"{path}: unreadable pickle ({type(e).__name__}: {why})") from None
     if not isinstance(data, dict):
         raise FreeclothError(f"{path}: expected a dict subject -> labels, got {type(data).__name__}")
     if subject not in data:

@@ -15,6 +15,7 @@ from pipeline.body.parts import Part
 from pipeline.body.reconstruct import scan_mesh_from_points
 from pipeline.body.smplx import axes_points, axes_rotations
 from pipeline.errors import FreeclothError
+from pipeline.sources.resynth.layout import find_subject_dir
 from pipeline.userfiles import Npz, check_array, check_finite
 
 SPLITS: tuple[str, ...] = ("train", "test")
@@ -37,7 +38,8 @@ FRAME_KEYS: tuple[str, ...] = (
 
 
 def minimal_body_shape_path(root: Path | str, subject: str) -> Path:
-    """Where FreeCloth keeps a subject's canonical body: ``<root>/minimal_body_shape/<subject>.obj``."""
+    """Where FreeCloth's README keeps a subject's canonical body: ``<root>/minimal_body_shape/<subject>.obj`` (the
+    full search over both layouts is ``layout.resolve_layout``)."""
     return Path(root) / "minimal_body_shape" / f"{subject}.obj"
 
 
@@ -64,16 +66,12 @@ def _sequence_of(stem: str, subject: str) -> str:
 
 
 def list_resynth_frames(root: Path | str, subject: str, splits: Iterable[str] = SPLITS) -> list[ResynthFrameRef]:
-    """The frame files ``<root>/<subject>/<split>/<subject>*.npz`` of each split, split by split, sorted by name.
+    """The frame files ``<subject folder>/<split>/<subject>*.npz`` of each split (the names FreeCloth globs), split by
+    split, sorted by name. The subject folder is ``<root>/<subject>`` (FreeCloth) or ``<root>/packed/<subject>`` (POP).
 
     A missing root, subject or split folder, or a split without frames, is a FreeclothError naming the folder.
     """
-    root = Path(root)
-    if not root.is_dir():
-        raise FreeclothError(f"{root}: ReSynth root folder not found (resynth.root)")
-    subj_dir = root / subject
-    if not subj_dir.is_dir():
-        raise FreeclothError(f"{subj_dir}: subject folder not found (resynth.root / resynth.subject)")
+    subj_dir, _ = find_subject_dir(root, subject)
     out: list[ResynthFrameRef] = []
     for split in splits:
         if split not in SPLITS:
@@ -185,7 +183,8 @@ def resynth_index(
     Returns {"frames": [{id, sequence, split, canonical_distance, name, file}], "canonical_frame": id}: ids 0.. in
     `list_resynth_frames` order, canonical_distance = `frame_canonical_distance` (only vtransf is read), file = the
     npz path relative to `root` (so the index does not depend on where the data lives), canonical_frame = the id of
-    the smallest distance. n_vertices: the body's vertex count, checked against every vtransf.
+    the smallest distance among the train frames (as the demo source does: test scans never shape the cut map; all
+    frames only when `splits` has no train). n_vertices: the body's vertex count, checked against every vtransf.
     """
     refs = list_resynth_frames(root, subject, splits)
     frames = []
@@ -200,7 +199,9 @@ def resynth_index(
                 "file": ref.path.relative_to(Path(root)).as_posix(),
             }
         )
-    return {"frames": frames, "canonical_frame": nearest_canonical([r["canonical_distance"] for r in frames])}
+    pool = [r for r in frames if r["split"] == "train"] or frames
+    best = nearest_canonical([r["canonical_distance"] for r in pool])
+    return {"frames": frames, "canonical_frame": pool[best]["id"]}
 
 
 def vertex_transforms_from(rotations: np.ndarray, canonical: np.ndarray, posed: np.ndarray) -> np.ndarray:

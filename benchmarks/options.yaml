@@ -1,0 +1,30 @@
+# The named options of the `ours` preset against the official choices and the legacy condition points
+# (benchmarks/fidelity.py --config benchmarks/options.yaml): the same budget as fidelity.yaml, on demo-skirt, 3 seeds.
+#   ours        the tiny preset as is (flip mirror-swap, vertex normals, the pool of area-uniform condition sets)
+#   posed-x     the official flip (negate x of the posed condition only, no left/right swap)
+#   fixed-set   one area-uniform condition set for every item (no per-item variation)
+#   legacy-uv   the pre-issue-11 condition: one index set drawn from the UV body points with replacement
+preset: tiny
+train:
+  epochs: 100
+  batch_size: 2
+  device: cpu
+  checkpoint_every: 0
+  log_every: 5
+  generated_points: garment
+  loss: {normal_start_epoch: 1}
+steps: 40
+seeds: [0, 1, 2]
+subjects:
+  demo-skirt: {}
+variants:
+  ours: {}
+  posed-x: {model: {flip: posed-x}}
+  fixed-set: {model: {condition_sampling: first}}
+  legacy-uv: {model: {condition_sampling: uv}}
+eval:
+  split: test
+  frames: 4
+  views: [front, back]
+  pictures: 1
+  gt_mesh: false

@@ -1,0 +1,84 @@
+"""The posed body surface in torch, for `model.net.freecloth`: barycentric blends of per-vertex values, per-point LBS
+transforms corrected onto the posed mesh, applying them to points and normals, and area-weighted vertex normals of a
+batch of meshes (the numpy counterparts live in `pipeline.body.geometry` / `pipeline.body.points`). All batched over a
+leading B and differentiable.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["apply_transform", "bary_interpolate", "mesh_vertex_normals", "point_transforms", "rotate_normals"]
+
+
+def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
+    """Barycentric blend of per-vertex values: values (B, V, C), corners (Q, 3) int64 vertex ids, bary (Q, 3)
+    → (B, Q, C) = Σ_k bary[:, k] · values[:, corners[:, k]] (may be a non-contiguous view). Differentiable w.r.t.
+    values.
+
+    On CPU it is one sparse (Q, V) x (V, B·C) product, because three gathers along dim 1 of a (B, V, C) tensor are
+    slow there (benchmarks/loader.py and benchmarks/train_step.py time what uses it); elsewhere, and for reduced
+    precision, the gathers."""
+    b, v, c = values.shape
+    if values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
+        q = corners.shape[0]
+        with warnings.catch_warnings():  # torch flags its CSR layout "beta"; CSR @ dense (+ its backward) is exact
+            warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta", UserWarning)
+            blend = torch.sparse_csr_tensor(
+                torch.arange(0, 3 * q + 1, 3, device=values.device),
+                corners.reshape(-1),
+                bary.reshape(-1).to(values.dtype),
+                (q, v),
+                check_invariants=False,
+            )
+        return (blend @ values.transpose(0, 1).reshape(v, b * c)).view(q, b, c).transpose(0, 1)
+    out = values.index_select(1, corners[:, 0]) * bary[:, 0:1].to(values.dtype)
+    for k in (1, 2):
+        out = out + values.index_select(1, corners[:, k]) * bary[:, k : k + 1].to(values.dtype)
+    return out
+
+
+def point_transforms(
+    verts_xyz: Tensor, verts_transform: Tensor, corners: Tensor, bary: Tensor, canonical: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-point LBS transforms of surface points, corrected so that they map the canonical points onto the mesh.
+
+    verts_xyz (B, V, 3); verts_transform (B, V, 3, 4) (or (B, V, 4, 4)); corners (Q, 3) int64; bary (Q, 3);
+    canonical (Q, 3) the canonical points p_c = Σ b_k v^c_k. Returns (posed (B, Q, 3) = Σ b_k v_k,
+    rotation R (B, Q, 3, 3) = Σ b_k R_k, translation t (B, Q, 3) = posed − R p_c), so that R p_c + t = posed.
+    """
+    b, v = verts_transform.shape[:2]
+    posed = bary_interpolate(verts_xyz, corners, bary)
+    rot = bary_interpolate(verts_transform[..., :3, :3].reshape(b, v, 9), corners, bary).reshape(b, -1, 3, 3)
+    trans = posed - torch.einsum("bqij,qj->bqi", rot, canonical.to(rot.dtype))
+    return posed, rot, trans
+
+
+def apply_transform(rot: Tensor, trans: Tensor, points: Tensor) -> Tensor:
+    """x = R p + t: rot (B, Q, 3, 3), trans (B, Q, 3), points (Q, 3) or (B, Q, 3) → (B, Q, 3)."""
+    if points.dim() == 2:
+        return torch.einsum("bqij,qj->bqi", rot, points) + trans
+    return torch.einsum("bqij,bqj->bqi", rot, points) + trans
+
+
+def rotate_normals(rot: Tensor, normals: Tensor) -> Tensor:
+    """normalise(R n): rot (B, Q, 3, 3), normals (Q, 3) or (B, Q, 3) → (B, Q, 3) unit vectors."""
+    eq = "bqij,qj->bqi" if normals.dim() == 2 else "bqij,bqj->bqi"
+    return F.normalize(torch.einsum(eq, rot, normals), dim=-1)
+
+
+def mesh_vertex_normals(verts_xyz: Tensor, faces: Tensor) -> Tensor:
+    """Area-weighted unit vertex normals of a batch of meshes: verts_xyz (B, V, 3), faces (F, 3) int64 → (B, V, 3)
+    (as `pipeline.body.geometry.vertex_normals`, in torch)."""
+    b, v, _ = verts_xyz.shape
+    x = verts_xyz.transpose(0, 1).reshape(v, b * 3)  # vertex-major: gathers and scatters move whole rows
+    t0, t1, t2 = (x.index_select(0, faces[:, k]).view(-1, b, 3) for k in range(3))
+    n = torch.linalg.cross(t1 - t0, t2 - t0, dim=-1).reshape(-1, b * 3)
+    acc = x.new_zeros(v, b * 3)
+    for k in range(3):
+        acc = acc.index_add(0, faces[:, k], n)
+    return F.normalize(acc.view(v, b, 3).transpose(0, 1), dim=-1)

@@ -1,0 +1,304 @@
+"""``freecloth subjects --check ID`` for ReSynth subjects: every file the pipeline would read, found where and with
+which shapes and counts, and the choices it will make (cut map source, canonical body, normals, part rule), before
+any work. Problems are collected (each a one-line message naming the file and field), not raised, so a user sees
+them all at once.
+
+Frames are checked from their npy headers only (no array is decompressed), except ``vtransf`` of the train frames,
+which picks the near-canonical frame exactly as the frames stage will.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import FreeclothError
+from pipeline.sources.resynth.layout import FACES_MASK_FILE, SPLITS_READ, ResynthLayout, resolve_layout
+
+FRAME_FIELDS = ("body_verts", "vtransf", "scan_pc", "scan_n")
+MAX_LISTED = 5  # problems listed per kind of file; the rest are counted
+
+
+@dataclass
+class CheckReport:
+    """findings: (item, status 'ok' | 'warn' | 'error', text) rows in reading order; choices: what the pipeline
+    will do, each with the manifest key that changes it."""
+
+    subject: str
+    findings: list[tuple[str, str, str]] = field(default_factory=list)
+    choices: dict[str, str] = field(default_factory=dict)
+
+    def add(self, item: str, status: str, text: str) -> None:
+        self.findings.append((item, status, text))
+
+    @property
+    def ok(self) -> bool:
+        return all(s != "error" for _, s, _ in self.findings)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "subject": self.subject,
+            "ok": self.ok,
+            "findings": [{"item": i, "status": s, "text": t} for i, s, t in self.findings],
+            "choices": self.choices,
+        }
+
+
+def npz_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """{member: (shape, dtype)} of an npz from the npy headers alone (nothing decompressed beyond the header)."""
+    out: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+    try:
+        with zipfile.ZipFile(path) as z:
+            for name in z.namelist():
+                if not name.endswith(".npy"):
+                    continue
+                with z.open(name) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    read = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
+                    shape, _, dtype = read(fh)
+                out[name[:-4]] = (tuple(shape), np.dtype(dtype))
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise FreeclothError(f"{path}: not a readable .npz file ({e})") from None
+    return out
+
+
+def _frame_problem(path: Path, heads: dict[str, tuple[tuple[int, ...], np.dtype]], n_v: int | None) -> str | None:
+    for k in FRAME_FIELDS:
+        if k not in heads:
+            return f"{path}: missing key '{k}'"
+    v = heads["body_verts"][0]
+    if len(v) != 2 or v[1] != 3 or (n_v is not None and v[0] != n_v):
+        return f"{path}: body_verts: expected ({n_v or 'V'}, 3), got {v}"
+    t = heads["vtransf"][0]
+    if len(t) != 3 or t[0] != v[0] or t[1:] not in ((3, 3), (4, 4)):
+        return f"{path}: vtransf: expected ({v[0]}, 3, 3) or ({v[0]}, 4, 4), got {t}"
+    pc, nrm = heads["scan_pc"][0], heads["scan_n"][0]
+    if len(pc) != 2 or pc[1] != 3 or nrm != pc:
+        return f"{path}: scan_pc / scan_n: expected (S, 3) both, got {pc} / {nrm}"
+    return None
+
+
+def _check_frames(rep: CheckReport, lay: ResynthLayout, n_v: int | None) -> None:
+    from pipeline.sources.resynth.frames import frame_canonical_distance
+
+    subject = lay.subject
+    best: tuple[float, str] | None = None
+    for split in SPLITS_READ:
+        d = lay.subject_dir / split
+        if not d.is_dir():
+            rep.add(f"frames/{split}", "error", f"{d}: split folder not found")
+            continue
+        files = sorted(p for p in d.glob(f"{subject}*.npz") if p.is_file())
+        other = [p for p in d.glob("*.npz") if not p.name.startswith(subject)]
+        problems, scan_sizes, vt_shapes = [], set(), set()
+        for p in files:
+            try:
+                heads = npz_headers(p)
+            except FreeclothError as e:
+                problems.append(str(e))
+                continue
+            msg = _frame_problem(p, heads, n_v)
+            if msg:
+                problems.append(msg)
+                continue
+            scan_sizes.add(heads["scan_pc"][0][0])
+            vt_shapes.add(heads["vtransf"][0][1:])
+            if split == "train":
+                dist = frame_canonical_distance(p, n_v)
+                if best is None or dist < best[0]:
+                    best = (dist, p.name)
+        if not files:
+            rep.add(f"frames/{split}", "error", f"{d}: no {subject}*.npz frame files")
+            continue
+        sizes = f"S = {min(scan_sizes)}" + (f"..{max(scan_sizes)}" if len(scan_sizes) > 1 else "") if scan_sizes else ""
+        vts = "/".join(f"(V, {a}, {b})" for a, b in sorted(vt_shapes))
+        rep.add(
+            f"frames/{split}",
+            "ok" if not problems else "error",
+            f"{len(files)} files in {d}; scan_pc {sizes}; vtransf {vts}",
+        )
+        for msg in problems[:MAX_LISTED]:
+            rep.add(f"frames/{split}", "error", msg)
+        if len(problems) > MAX_LISTED:
+            rep.add(f"frames/{split}", "error", f"... and {len(problems) - MAX_LISTED} more bad frame files")
+        if other:
+            rep.add(f"frames/{split}", "warn", f"{len(other)} .npz not named {subject}*.npz: not read (as FreeCloth)")
+    for split in lay.extra_splits:
+        n = len(list((lay.subject_dir / split).glob("*.npz")))
+        rep.add(f"frames/{split}", "warn", f"{n} files: not read (FreeCloth reads train and test only)")
+    if best is not None:
+        rep.choices["cut-map frame"] = f"{best[1]} (nearest-canonical train frame, {best[0]:.4f} rad)"
+
+
+def _guard(rep: CheckReport, item: str, fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except FreeclothError as e:
+        rep.add(item, "error", str(e))
+        return None
+
+
+def check_resynth(subject: Any) -> CheckReport:
+    """Check a ReSynth subject's files (see the module docstring). subject: a validated ``pipeline.subject.Subject``
+    with source 'resynth'."""
+    from pipeline.sources.resynth.layout import find_uv_files
+
+    spec, body = subject.resynth, subject.body
+    rep = CheckReport(subject.id)
+    lay = _guard(rep, "data folder", lambda: resolve_layout(spec.root, spec.subject, spec.cut_map))
+    if lay is not None:
+        rep.add(
+            "data folder", "ok", f"{lay.subject_dir} ({'POP, under packed/' if lay.layout == 'pop' else 'FreeCloth'})"
+        )
+    model = _guard(rep, "SMPL-X model", lambda: _check_model(rep, body.model_path))
+    n_v = model.n_vertices if model is not None else None
+    if lay is not None:
+        _check_frames(rep, lay, n_v)
+    uv_files = _guard(rep, "UV assets", lambda: find_uv_files(spec.uv_assets, body.uv_resolution))
+    uv = (
+        _guard(rep, "UV assets", lambda: _check_uv(rep, spec.uv_assets, body.uv_resolution, model))
+        if uv_files
+        else None
+    )
+    if lay is not None:
+        _check_canonical(rep, lay, spec.canonical, model)
+        _check_cut_map(rep, lay, subject, uv)
+    _check_choices(rep, subject, lay, model, uv)
+    return rep
+
+
+def _check_model(rep: CheckReport, model_path: Any) -> Any:
+    from pipeline.body.smplx import load_smplx_model
+
+    m = load_smplx_model(model_path)
+    extra = ", ".join(
+        n for n, ok in (("kintree_table", m.parents is not None), ("vt/ft", m.corner_uvs is not None)) if ok
+    )
+    rep.add(
+        "SMPL-X model",
+        "ok",
+        f"{m.path}: v_template {m.v_template.shape}, f {m.faces.shape}, weights {m.weights.shape}"
+        + (f"; {extra}" if extra else ""),
+    )
+    return m
+
+
+def _check_uv(rep: CheckReport, folder: Any, resolution: int, model: Any) -> Any:
+    from pipeline.sources.resynth.assets import load_uv_assets
+
+    uv = load_uv_assets(folder, resolution, model)
+    n_faces = len(np.unique(uv.points.face))
+    rep.add(
+        "UV assets",
+        "ok",
+        f"{uv.layout} layout: {uv.mask_path} {uv.face_image.shape}, {uv.bary_path} ({resolution**2}, 3): "
+        f"{len(uv.points)} body points on {n_faces} of {len(uv.faces)} faces; faces from {uv.faces_path}",
+    )
+    _note_face_parts(rep, uv)
+    return uv
+
+
+def _note_face_parts(rep: CheckReport, uv: Any) -> None:
+    """FreeCloth's assets/smplx_face_part.json (face lists per region) is reported, not read: on the real assets its
+    head + hand + feet faces hold exactly the paper's N_u = 13,240 unclothed body points."""
+    import json
+
+    path = uv.mask_path.parent / "smplx_face_part.json"
+    if not path.is_file():
+        return
+    try:
+        parts = json.loads(path.read_text())
+        counts = {
+            k: int(np.isin(uv.points.face, np.asarray(parts[k], dtype=np.int64)).sum())
+            for k in ("head", "hand", "feet")
+        }
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        rep.add("face parts", "warn", f"{path}: unreadable ({type(e).__name__}), not used")
+        return
+    total = sum(counts.values())
+    detail = ", ".join(f"{k} {n}" for k, n in counts.items())
+    rep.add("face parts", "warn", f"{path}: not read; its head/hand/feet faces hold {total} body points ({detail})")
+
+
+def _check_canonical(rep: CheckReport, lay: ResynthLayout, canonical: str, model: Any) -> None:
+    from pipeline.body.smplx import load_obj_vertices
+
+    if lay.minimal_body is not None:
+        v = _guard(
+            rep, "canonical body", lambda: load_obj_vertices(lay.minimal_body, model.n_vertices if model else None)
+        )
+        if v is not None:
+            rep.add("canonical body", "ok", f"{lay.minimal_body}: {len(v)} vertices")
+    path = _guard(rep, "canonical body", lambda: lay.canonical_body(canonical))  # type: ignore[arg-type]
+    if canonical == "template":
+        rep.choices["canonical body"] = "SMPL-X v_template [resynth.canonical: template]"
+    elif path is not None:
+        rep.choices["canonical body"] = f"{path} [resynth.canonical: subject]"
+
+
+def _check_cut_map(rep: CheckReport, lay: ResynthLayout, subject: Any, uv: Any) -> None:
+    from pipeline.sources.resynth.cutmap import load_cut_map
+
+    if lay.cut_map is None:
+        rep.add("cut map", "warn", f"no cut_map.pkl (searched: {', '.join(map(str, lay.cut_map_searched))})")
+    else:
+        n = len(uv.points) if uv is not None else None
+        labels = _guard(rep, "cut map", lambda: load_cut_map(lay.cut_map, lay.subject, n))
+        if labels is not None:
+            c = np.bincount(labels, minlength=3)
+            rep.add(
+                "cut map",
+                "ok",
+                f"{lay.cut_map}: {len(labels)} labels (unclothed {c[0]}, deformed {c[1]}, generated {c[2]})",
+            )
+    fm = [d / FACES_MASK_FILE for d in lay.data_dirs if (d / FACES_MASK_FILE).is_file()]
+    if fm:
+        rep.add("faces mask", "warn", f"{fm[0]}: not read (FreeCloth uses it only for uv_resample at test time)")
+
+
+def _check_choices(rep: CheckReport, subject: Any, lay: ResynthLayout | None, model: Any, uv: Any) -> None:
+    from pipeline.body.parts import point_parts
+    from pipeline.body.points import point_normals
+    from pipeline.body.smplx import load_obj_vertices
+    from pipeline.dag import resynth_cutmap_source
+
+    source = _guard(rep, "cut map", lambda: resynth_cutmap_source(subject))
+    if source is not None:
+        how = (
+            "as written"
+            if subject.cutmap_source()
+            else "default: " + ("the file is there" if source == "official" else "no file")
+        )
+        rep.choices["cut map source"] = f"{source} ({how}) [stages.cutmap.source: ours | official]"
+    spec, normals = subject.resynth, subject.body.normals or "face"
+    text = (
+        f"{normals} ({'as written' if subject.body.normals else 'default for ReSynth'}) [body.normals: face | vertex]"
+    )
+    rule = spec.part_rule
+    rule_text = f"{rule} [resynth.part_rule: skirt | dominant]"
+    if model is not None and uv is not None:
+        obj = lay.minimal_body if (lay is not None and spec.canonical == "subject") else None
+        verts = load_obj_vertices(obj, model.n_vertices) if obj is not None else model.v_template
+        fn = point_normals(verts, uv.faces, uv.points, "face").astype(np.float64)
+        vn = point_normals(verts, uv.faces, uv.points, "vertex").astype(np.float64)
+        ang = np.degrees(np.arccos(np.clip((fn * vn).sum(axis=1), -1.0, 1.0)))
+        p95 = np.percentile(ang, 95)
+        text += f"; face vs vertex normals at the body points: mean {ang.mean():.1f}, p95 {p95:.1f}, "
+        text += f"max {ang.max():.1f} deg"
+        pts = {
+            r: point_parts(model.vertex_parts(r), uv.faces, uv.points.face, uv.points.bary)
+            for r in ("skirt", "dominant")
+        }
+        changed = int(np.sum(pts["skirt"] != pts["dominant"]))
+        rule_text += f"; {changed} of {len(uv.points)} body points get another part under the other rule"
+    rep.choices["normals"] = text
+    rep.choices["part rule"] = rule_text

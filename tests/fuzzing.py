@@ -1,0 +1,42 @@
+"""What the fuzz suite (tests/test_fuzz_*.py) shares: its settings and its invariant.
+
+Invariant for every reader: a correct result, or a one-line `FreeclothError` naming the file — never another
+exception (a traceback at the CLI), never a silent wrong read.
+
+Default (inside `make test`): a bounded run, derandomized so CI is reproducible. `make fuzz` sets FREECLOTH_FUZZ=long:
+FREECLOTH_FUZZ_SCALE (default 25) times more examples per test, freshly random each run (a failure prints the
+`@reproduce_failure` blob to replay it).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from hypothesis import HealthCheck, settings
+
+from pipeline.errors import FreeclothError
+
+LONG = os.environ.get("FREECLOTH_FUZZ") == "long"
+SCALE = int(os.environ.get("FREECLOTH_FUZZ_SCALE", "25"))
+
+
+def fuzz(examples: int) -> settings:
+    """Settings of one fuzz test: `examples` per default run (x SCALE in the long run), no deadline (the machine is
+    shared), no example database (nothing written into the checkout)."""
+    return settings(
+        max_examples=examples * (SCALE if LONG else 1),
+        deadline=None,
+        derandomize=not LONG,
+        database=None,
+        print_blob=LONG,
+        suppress_health_check=list(HealthCheck),
+    )
+
+
+def assert_one_line(exc: BaseException, path: Path | str) -> None:
+    """`exc` is a FreeclothError whose message is one line naming `path` (its full path or its file name)."""
+    assert isinstance(exc, FreeclothError), f"{type(exc).__name__}: {exc}"
+    msg = str(exc)
+    assert "\n" not in msg, msg
+    assert str(path) in msg or Path(path).name in msg, f"{path} not named in: {msg}"
