@@ -15,7 +15,7 @@ train:
   log_every: 5
   generated_points: garment
   loss: {normal_start_epoch: 1}
-steps: 40
+steps: 120
 seeds: [0, 1, 2]
 subjects:
   demo-longdress: {}

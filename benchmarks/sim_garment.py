@@ -51,6 +51,67 @@ def _pose_fn(model: AnnyBody):
     return fn
 
 
+def _spec(kind: str, overrides: dict) -> tuple[GarmentSpec, ScanSpec, int]:
+    """The sim-<kind> manifest's garment, scan and scan points, else the preset with the default simulation."""
+    try:
+        subj = find_subject(f"sim-{kind}")
+        spec, scan, n_scan = subj.garment_spec(), subj.frames.scan, subj.frames.scan_points
+    except Exception:  # no manifest for this type
+        spec, scan, n_scan = GarmentSpec.preset(kind).model_copy(update={"mode": "simulated"}), ScanSpec(), 40000
+    spec = spec.model_copy(update={"sim": spec.sim.model_copy(update=overrides)})
+    return spec, (scan if scan.mode == "fused" else ScanSpec(mode="fused")), n_scan
+
+
+def _cutmap(model: AnnyBody, arrays: dict, rp: np.ndarray, cloth: np.ndarray, rest, spec, scan, n_scan: int) -> None:
+    t = time.perf_counter()
+    frame = build_sim_frame(model, arrays, rp, cloth, rest.faces, rest.rows, rest.cols, spec, n_scan, 0, scan)
+    views = render_views(frame["scan_vertices"], frame["scan_faces"], resolution=1024)
+    masks = GeometricSegmenter().segment(views, frame, arrays)
+    gt = gt_loose_masks(views, frame["scan_face_label"])
+    acc = cutmap_accuracy(compute_cutmap(views, masks, frame, arrays)["labels"], frame["bp_gt_label"])
+    print(
+        f"cut map (draped rest frame, fused scan, {time.perf_counter() - t:.0f} s): mask IoU front "
+        f"{mask_iou(masks['front'], gt['front']):.4f} back {mask_iou(masks['back'], gt['back']):.4f}; "
+        f"IoU generated {acc['iou_generated']:.4f} deformed {acc['iou_deformed']:.4f} "
+        f"unclothed {acc['iou_unclothed']:.4f} accuracy {acc['accuracy']:.4f}"
+    )
+
+
+def _walk(model: AnnyBody, arrays: dict, sim: ClothSim, draped: tuple, rp: np.ndarray, n: int) -> None:
+    rest, sim_p = sim.rest, sim.sim
+    edges = mesh_edges(rest.faces)
+    rest_len = np.linalg.norm(rest.vertices[edges[:, 0]] - rest.vertices[edges[:, 1]], axis=1)
+    walk = walk_cycle(model, n).poses
+    drive = sequence_drive("walk", walk, rp, sim_p)
+    sim.set_state(*draped)
+    t = time.process_time()
+    cloth = run_drive(sim, drive, _pose_fn(model))
+    t = time.process_time() - t
+    print(f"walk: {len(drive.poses)} drive frames {t:.1f} s cpu = {t / len(drive.poses):.3f} s per frame per core")
+    qs = [
+        cloth_quality(c, rest.faces, rest_len, edges, model.pose(p).vertices, arrays["faces"], 0.005)
+        for p, c in zip(walk, cloth, strict=True)
+    ]
+    for key, of in (("penetrating", "vertices"), ("body_crossings", "edges"), ("self_crossings", "edges")):
+        print(f"  {key}: max {max(q[key] for q in qs)} (of {qs[0][of]})")
+    print(
+        f"  min signed distance {min(q['min_sdf'] for q in qs) * 1000:.1f} mm; stretch p50 "
+        f"{np.median([q['stretch_p50'] for q in qs]):.4f}, p99 max {max(q['stretch_p99'] for q in qs):.4f}, "
+        f"max {max(q['stretch_max'] for q in qs):.4f}"
+    )
+    # dynamics: the same pose along two motions
+    k = n // 4
+    sim.set_state(*draped)
+    sim.set_body(model.pose(rp).vertices)
+    slow = run_drive(sim, sequence_drive("random", walk[k][None], rp, sim_p), _pose_fn(model))[0]
+    print(
+        f"dynamics: walk frame {k} by walking vs by blend+hold from rest: hem RMS "
+        f"{hem_rms(cloth[k], slow, rest) * 1000:.1f} mm (bottom row), "
+        f"{hem_rms(cloth[k], slow, rest, hem_rows=rest.rows // 3) * 1000:.1f} mm (lowest third); "
+        "procedural garment: 0 by construction"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--garments", default="skirt,longdress")
@@ -65,17 +126,9 @@ def main() -> None:
     rp = model.rest_pose()
     posed = model.pose(rp)
     for kind in args.garments.split(","):
-        try:
-            subj = find_subject(f"sim-{kind}")
-            spec, scan, n_scan = subj.garment_spec(), subj.frames.scan, subj.frames.scan_points
-        except Exception:  # no manifest for this type: the preset with the default simulation
-            spec, scan, n_scan = GarmentSpec.preset(kind).model_copy(update={"mode": "simulated"}), None, 40000
-        spec = spec.model_copy(update={"sim": spec.sim.model_copy(update=json.loads(args.sim))})
-        scan = scan or ScanSpec(mode="fused")
+        spec, scan, n_scan = _spec(kind, json.loads(args.sim))
         sim_p = spec.sim
         rest = cloth_rest(rig, posed.vertices, posed.transforms, spec)
-        edges = mesh_edges(rest.faces)
-        rest_len = np.linalg.norm(rest.vertices[edges[:, 0]] - rest.vertices[edges[:, 1]], axis=1)
         print(
             f"== {kind}: cloth {len(rest.vertices)} vertices / {len(rest.faces)} triangles ({rest.rows} x "
             f"{rest.cols}), {sim_p.substeps} steps per 1/{sim_p.fps:g} s, self-contact {sim_p.self_contact}"
@@ -91,60 +144,9 @@ def main() -> None:
             f"{(t2 - t1) / max(n_drape, 1):.3f} s per frame per core"
         )
         draped = (sim.positions, sim.velocities)
-
-        # 3. the cut map of the draped rest frame, fused scan
-        t3 = time.perf_counter()
-        frame = build_sim_frame(model, arrays, rp, draped[0], rest.faces, rest.rows, rest.cols, spec, n_scan, 0, scan)
-        views = render_views(frame["scan_vertices"], frame["scan_faces"], resolution=1024)
-        masks = GeometricSegmenter().segment(views, frame, arrays)
-        gt = gt_loose_masks(views, frame["scan_face_label"])
-        acc = cutmap_accuracy(compute_cutmap(views, masks, frame, arrays)["labels"], frame["bp_gt_label"])
-        print(
-            f"cut map (draped rest frame, fused scan, {time.perf_counter() - t3:.0f} s): mask IoU front "
-            f"{mask_iou(masks['front'], gt['front']):.4f} back {mask_iou(masks['back'], gt['back']):.4f}; "
-            f"IoU generated {acc['iou_generated']:.4f} deformed {acc['iou_deformed']:.4f} "
-            f"unclothed {acc['iou_unclothed']:.4f} accuracy {acc['accuracy']:.4f}"
-        )
-        np.savez_compressed(f"/tmp/sim-{kind}-rest-frame.npz", **frame)
-        if args.skip_walk:
-            continue
-
-        # 1. walking: time and quality
-        walk = walk_cycle(model, args.walk_frames).poses
-        drive = sequence_drive("walk", walk, rp, sim_p)
-        sim.set_state(*draped)
-        t4 = time.process_time()
-        cloth = run_drive(sim, drive, _pose_fn(model))
-        t5 = time.process_time()
-        print(
-            f"walk: {len(drive.poses)} drive frames {t5 - t4:.1f} s cpu = {(t5 - t4) / len(drive.poses):.3f} s "
-            "per frame per core"
-        )
-        qs = [
-            cloth_quality(c, rest.faces, rest_len, edges, model.pose(p).vertices, arrays["faces"], 0.005)
-            for p, c in zip(walk, cloth, strict=True)
-        ]
-        for key in ("penetrating", "body_crossings", "self_crossings"):
-            print(
-                f"  {key}: max {max(q[key] for q in qs)} (of {qs[0]['vertices' if key == 'penetrating' else 'edges']})"
-            )
-        print(
-            f"  min signed distance {min(q['min_sdf'] for q in qs) * 1000:.1f} mm; stretch p50 "
-            f"{np.median([q['stretch_p50'] for q in qs]):.4f}, p99 max {max(q['stretch_p99'] for q in qs):.4f}, "
-            f"max {max(q['stretch_max'] for q in qs):.4f}"
-        )
-
-        # 2. dynamics: the same pose along two motions
-        k = args.walk_frames // 4
-        sim.set_state(*draped)
-        sim.set_body(posed.vertices)
-        slow = run_drive(sim, sequence_drive("random", walk[k][None], rp, sim_p), _pose_fn(model))[0]
-        print(
-            f"dynamics: walk frame {k} by walking vs by blend+hold from rest: hem RMS "
-            f"{hem_rms(cloth[k], slow, rest) * 1000:.1f} mm (bottom row), "
-            f"{hem_rms(cloth[k], slow, rest, hem_rows=rest.rows // 3) * 1000:.1f} mm (lowest third); "
-            "procedural garment: 0 by construction"
-        )
+        _cutmap(model, arrays, rp, draped[0], rest, spec, scan, n_scan)
+        if not args.skip_walk:
+            _walk(model, arrays, sim, draped, rp, args.walk_frames)
 
 
 if __name__ == "__main__":

@@ -61,7 +61,9 @@ class SegmentStageParams(_P):
     @field_serializer("sam_encoder", "sam_decoder")
     def _location_is_not_content(self, _path: str | None) -> None:
         """Dumps (the key, the manifest) hold the files' content hashes only: the same ONNX files elsewhere give the
-        same key. Always null, so the geometric backend's dump (and key) is what it was when paths were hashed."""
+        same key. Always null, so the geometric backend's dump (and key) is what it was when paths were hashed; every
+        SAM key changed with this (which also retires SAM masks made before SAM's own PIL resize was matched), so the
+        segment version needs no bump."""
         return None
 
 

@@ -171,17 +171,17 @@ def _assert_disk_full_error(p: tuple[int, str], cache: Path, failed: str) -> Non
 
 
 def test_full_disk_write_wrapper(fresh, demo_pipeline, tmp_path: Path) -> None:
-    """ENOSPC part-way through a frame file of the frames stage: one line, nothing half-written, the next run
+    """ENOSPC part-way through views.npz of the render stage: one line, nothing half-written, the next run
     completes and matches a clean run."""
     cache, manifests = fresh
-    _prepopulate(cache, demo_pipeline, ["body"])
+    _prepopulate(cache, demo_pipeline, ["body", "frames"])
     launcher = tmp_path / "full_disk.py"
     launcher.write_text(WRAPPER)
-    env = dict(_env(cache, manifests), FREECLOTH_TEST_DISK_BYTES=str(3_000_000))
+    env = dict(_env(cache, manifests), FREECLOTH_TEST_DISK_BYTES=str(1_000_000))  # views.npz: 2.2 MB
     cmd = [sys.executable, str(launcher), "-q", "preprocess", "subject", "test-skirt", "--until", "render"]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
-    _assert_disk_full_error((r.returncode, r.stderr), cache, "frames")
-    assert "frames/" in r.stderr and ".npz" in r.stderr
+    _assert_disk_full_error((r.returncode, r.stderr), cache, "render")
+    assert "/tmp/render-" in r.stderr and "views.npz" in r.stderr
     p = _cli(cache, manifests, "--until", "render")
     _, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
@@ -207,7 +207,7 @@ def test_full_disk_tmpfs(fresh, demo_pipeline, tmp_path: Path) -> None:
     _prepopulate(seed, demo_pipeline, STAGES[:-1])
     used = sum(-(-p.stat().st_size // 4096) * 4096 for p in seed.rglob("*") if p.is_file() and not p.is_symlink())
     shards = sum(f["size"] for f in demo_pipeline["results"]["shards"].artifact.manifest["files"].values())
-    room_kb = (used + shards // 3) // 1024 + 64  # a third of the shards fits
+    room_kb = (used + shards // 8) // 1024 + 64  # an eighth of the shards fits
     out = tmp_path / "out"
     out.mkdir()
     cli = f"{sys.executable} {ROOT / 'cli.py'} -q preprocess subject test-skirt"

@@ -156,3 +156,29 @@ def test_the_scan_switch_changes_frames_and_downstream_keys_only(tmp_path) -> No
     assert all(fused_keys[s] != plain[s] for s in ("frames", "render", "segment", "cutmap"))
     with pytest.raises(ManifestError, match=r"frames\.scan\.mode"):
         keys("simexact", "", ", mode: simulated")
+
+
+def _poisson_job(points: np.ndarray) -> int:
+    from pipeline.body.reconstruct import scan_mesh_from_points
+
+    return len(scan_mesh_from_points(points, points, depth=6)[1])
+
+
+def test_poisson_in_a_forked_worker_after_openmp_in_the_parent() -> None:
+    """libgomp's pool does not survive fork: Poisson's OpenMP loops in a forked worker whose parent ran torch on two
+    threads used to wait forever (the frames stage forks its scan workers)."""
+    import multiprocessing as mp
+
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = torch.randn(1_000_000)
+        torch.exp(x).sum()  # an OpenMP region with two threads in this (parent) process
+        p = np.random.default_rng(0).normal(size=(5000, 3))
+        p = (p / np.linalg.norm(p, axis=1, keepdims=True)).astype(np.float32)
+        with mp.get_context("fork").Pool(1) as pool:
+            assert pool.apply_async(_poisson_job, (p,)).get(timeout=60) > 1000
+    finally:
+        torch.set_num_threads(n)

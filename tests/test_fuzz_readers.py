@@ -1,7 +1,9 @@
 """Fuzzing the readers of user files: ReSynth frame npz files, the UV assets, FreeCloth's cut_map.pkl, SAM ONNX models.
 
 Invariant (tests/fuzzing.py): a correct result (what the file holds, as documented) or a one-line FreeclothError
-naming the file. Hostile pickles never run anything.
+naming the file. Hostile pickles never run anything. npz members are CRC-checked by zip, so damage there must be an
+error; .npy and pickle files carry no checksum, so a damaged one may read back as other valid values — "correct"
+then means what the damaged file holds.
 """
 
 from __future__ import annotations
@@ -170,13 +172,15 @@ def test_uv_assets(tmp_path_factory, data: st.DataObject, seed: int) -> None:
         msg = str(e)
         assert "\n" not in msg and any(n in msg for n in names.values()), msg
         return
-    assert not damaged or (d / names[target]).read_bytes()  # a damaged file read back must still be an array
-    mask = np.asarray(stored["mask"])
+    # .npy has no checksum: a flipped data byte is a different (valid) array, so "correct" means what the files
+    # hold now, as numpy reads them
+    held = {k: np.load(d / name, allow_pickle=False) for k, name in names.items()} if damaged else stored
+    mask = np.asarray(held["mask"])
     valid = np.flatnonzero(mask.reshape(-1) >= 0)
     np.testing.assert_array_equal(uv.points.face, mask.reshape(-1)[valid])
     np.testing.assert_allclose(uv.points.bary.sum(axis=1), 1.0, atol=1e-5)
     assert (uv.points.bary >= 0).all() and np.isfinite(uv.points.bary).all()
-    np.testing.assert_array_equal(uv.faces, np.asarray(stored["faces"]).astype(np.int32))
+    np.testing.assert_array_equal(uv.faces, np.asarray(held["faces"]).astype(np.int32))
 
 
 # ------------------------------------------------------------------------------------------------- cut_map.pkl

@@ -72,7 +72,7 @@ PAPER_LOSS = {
     "collision_form": "paper",  # L_c = 1/N_g Σ max(ε − d, 0); ε not stated: the official 5 mm
 }
 PAPER_MODEL = {**OFFICIAL_MODEL, "unclothed_normals": "body"}  # "we simply replicate unclothed regions"
-OURS_OPTIONS = {"flip", "condition_normals", "body_normals", "unclothed_normals"}
+OURS_OPTIONS = {"condition_normals", "body_normals", "unclothed_normals"}  # measured: benchmarks/options.yaml
 
 
 def _check(cfg: TrainConfig, train: dict, loss: dict, model: dict) -> None:
@@ -111,14 +111,15 @@ def test_ours_is_official_but_for_the_named_options() -> None:
     differ = {k for k in OFFICIAL_MODEL if getattr(mo, k) != getattr(mf, k)}
     assert differ == OURS_OPTIONS
     assert (mo.flip, mo.condition_normals, mo.body_normals, mo.unclothed_normals) == (
-        "mirror-swap",
+        "posed-x",
         "vertex",
         "artifact",
         "body",
     )
     assert mo.replace(name="official", **{k: getattr(mf, k) for k in OURS_OPTIONS}) == mf
+    # tiny keeps the pre-issue-11 options (the baseline of benchmarks/options.yaml): mirror-swap flips
     tiny = ModelConfig.tiny()
-    assert all(getattr(tiny, k) == getattr(mo, k) for k in OURS_OPTIONS)
+    assert tiny.flip == "mirror-swap" and all(getattr(tiny, k) == getattr(mo, k) for k in OURS_OPTIONS)
 
 
 def test_generated_points_by_garment() -> None:
@@ -164,9 +165,9 @@ def test_preset_table_reads_the_presets() -> None:
     assert [r["item"] for r in rows] == [it.name for it in ITEMS]
     by = {r["item"]: r for r in rows}
     assert by["λ_rd"]["paper"] == 2e3 and by["λ_rd"]["official"] == 1e4
-    assert by["flip"]["ours"] == "mirror-swap" and by["N_g, long dress"]["official"] == 32768
+    assert by["flip"]["ours"] == "posed-x" and by["N_g, long dress"]["official"] == 32768
     text = preset_markdown()
     assert "| λ_col | **0.02** | 0.025 | 0.025 |" in text  # differences from official in bold
-    assert "| flip | posed-x | posed-x | **mirror-swap** |" in text
+    assert "| unclothed normals | **body** | predicted | **body** |" in text
     for it in ITEMS:
         assert preset_value(it, "official") == by[it.name]["official"]

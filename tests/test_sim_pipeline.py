@@ -115,6 +115,29 @@ def test_cut_map_of_a_simulated_subject(sim_run: dict) -> None:
     assert acc["iou_generated"] > 0.85 and acc["iou_deformed"] > 0.75
 
 
+def test_contact_growth_finds_the_cloth_lying_on_the_body(sim_run: dict) -> None:
+    """The draped skirt rests on the hips and buttocks as close as a near-body top: without the contact growth the
+    welded-scan mask misses those parts."""
+    from pipeline.stages.body import load_body
+    from pipeline.stages.render import canonical_frame, load_views
+    from pipeline.stages.segment import GeometricParams, GeometricSegmenter, gt_loose_masks, mask_iou
+
+    res = sim_run["results"]
+    body = load_body(res["body"].artifact)
+    _, frame = canonical_frame(res["frames"].artifact)
+    views = load_views(res["render"].artifact)
+    gt = gt_loose_masks(views, frame["scan_face_label"])
+    ious = {}
+    for contact in (True, False):
+        seg = GeometricSegmenter(GeometricParams(contact=contact))
+        masks = seg.segment(views, frame, body)
+        assert not seg.last_layers  # one welded surface
+        ious[contact] = min(mask_iou(masks[n], gt[n]) for n in views)
+    print(f"welded-scan mask IoU (worse view): contact growth {ious[True]:.4f}, without {ious[False]:.4f}")
+    # measured on this tiny subject: 0.927 with, 0.912 without (a smaller gain than hoped; see the session note)
+    assert ious[True] > 0.9 and ious[True] > ious[False]
+
+
 def test_sam_backend_runs_on_a_simulated_subject(sim_run: dict, tmp_path: Path) -> None:
     import torch
     from test_sam import _Core, _Decoder, _export, _PaddedEncoder

@@ -10,12 +10,12 @@ per-item variation costs only gathers. Set 0 is used at evaluation.
 Flips (`ModelConfig.flip`, per batch element):
 * "posed-x" (official): negate x of the posed xyz and posed normals of the condition (the canonical xyz, which only
   the grouping sees, stays), generate, negate x of the generated points and normals. Each part keeps its slot.
-* "mirror-swap" (ours): mirror canonical and posed xyz and normals *and* swap the left/right parts (slot "upper leg
-  L" receives the mirrored right upper leg, which now lies at +x like a left leg), generate, negate x back. The
-  flipped frame is then a plausible frame of the mirrored person and the generator's part → primitive assignment
-  keeps its meaning. No grouping is recomputed: FPS, ball query and three-NN depend on pairwise distances only,
-  which a reflection preserves, so the mirrored right leg (point order kept) reuses the right leg's stored grouping
-  (relative xyz negated in x).
+* "mirror-swap" (pre-issue-11, `tiny`): mirror canonical and posed xyz and normals *and* swap the left/right parts
+  (slot "upper leg L" receives the mirrored right upper leg, which now lies at +x like a left leg), generate, negate
+  x back. The flipped frame is then a plausible frame of the mirrored person and the generator's part → primitive
+  assignment keeps its meaning. No grouping is recomputed: FPS, ball query and three-NN depend on pairwise distances
+  only, which a reflection preserves, so the mirrored right leg (point order kept) reuses the right leg's stored
+  grouping (relative xyz negated in x). Measured worse on NML than "posed-x" (README "Presets").
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ paper's 10.83 M (garment codes excluded: they add `n_vertices * code_dim + code_
 vertices). `paper` is the paper's text where it says something: local pose codes of M_p = 256 channels (the official
 code uses 128, and its parameter count is the one the paper's table reports) and unclothed points replicated; where
 the text is silent it takes the official value. `ours` keeps the official sizes with the options this project
-chooses (mirror + left/right swap on flips, interpolated vertex normals, the body artifact's point normals). `tiny`
-has small widths with the `ours` options. The per-item differences are in `PRESET_ITEMS` (one row per option).
+chooses where they measured better (`model.train.presets`, README "Presets"). `tiny` has small widths and this
+project's pre-issue-11 options. `python -m model.train.presets` prints the items side by side.
 """
 
 from __future__ import annotations
@@ -141,10 +141,11 @@ class ModelConfig:
 
     Options (see `model.net.freecloth` for what each does):
     flip: the flip augmentation. "posed-x" (official): negate x of the condition's posed xyz and posed normals only,
-      generate, negate x of the output; "mirror-swap" (ours): mirror canonical and posed xyz and normals and swap the
-      left/right parts, so a flipped frame is a plausible frame of the mirrored person.
+      generate, negate x of the output; "mirror-swap" (this project's before issue 11; `tiny`): mirror canonical and
+      posed xyz and normals and swap the left/right parts, so a flipped frame is a plausible frame of the mirrored
+      person (measured worse on NML than posed-x: README "Presets").
     condition_normals: posed normals of the generator's condition points: "face" (official: the posed triangle's
-      normal) or "vertex" (ours: interpolated area-weighted vertex normals).
+      normal) or "vertex" (ours: interpolated area-weighted vertex normals, smooth across triangles).
     body_normals: canonical normals of the body points (the decoder input, the unclothed normals): "face" (official:
       each point's canonical triangle normal, computed by the model) or "artifact" (the shards' bp_normal, i.e. the
       manifest's body.normals: vertex normals for demo subjects, face normals for ReSynth).
@@ -189,18 +190,18 @@ class ModelConfig:
 
     @classmethod
     def ours(cls) -> ModelConfig:
-        """The official sizes with this project's options (see `PRESET_ITEMS`)."""
+        """The official sizes with this project's options (`model.train.presets` prints how they differ)."""
+        # Measured on demo-skirt (benchmarks/options.yaml, 3 seeds): the official flip beat mirror-swap on NML, and
+        # these three normals options together beat the official ones on NML; nothing else beyond the seed spread.
         return cls(
-            name="ours",
-            flip="mirror-swap",
-            condition_normals="vertex",
-            body_normals="artifact",
-            unclothed_normals="body",
+            name="ours", condition_normals="vertex", body_normals="artifact", unclothed_normals="body"
         ).validate()
 
     @classmethod
     def tiny(cls) -> ModelConfig:
-        """Small widths and point counts for CPU tests (a training step well under a second); the `ours` options."""
+        """Small widths and point counts for CPU tests (a training step well under a second), with the options this
+        project had before issue 11 (mirror-swap flips, vertex and artifact normals, replicated unclothed points; the
+        baseline of benchmarks/options.yaml)."""
         code_dim = 8
         local = LocalEncoderConfig(
             sa=(SALayerSpec(64, 0.25, 8, (16, 16, 32)), SALayerSpec(16, 0.5, 8, (32, 32, 64))),
@@ -214,7 +215,6 @@ class ModelConfig:
         )
         gen = GeneratorConfig(grid=(4, 8), style_dim=part.style_dim, bottleneck=64, mlp_hidden=64, se_reduction=4)
         dec = DecoderConfig(pose_dim=local.out_dim, code_dim=code_dim, hidden=32)
-        ours = cls.ours()
         return cls(
             name="tiny",
             local_encoder=local,
@@ -222,7 +222,10 @@ class ModelConfig:
             part_encoder=part,
             generator=gen,
             code_dim=code_dim,
-            **{k: getattr(ours, k) for k in OPTION_VALUES},
+            flip="mirror-swap",
+            condition_normals="vertex",
+            body_normals="artifact",
+            unclothed_normals="body",
         ).validate()
 
     def with_generated_points(self, n_generated: int) -> ModelConfig:

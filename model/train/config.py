@@ -10,8 +10,8 @@ Presets (`TrainConfig.from_preset`), each pinned item by item by tests/test_pres
 - `paper`: the paper's text (Sec. 3.4 and supp. "Training"): one learning rate 3e-4, λ_cd 1e4, λ_n 1 from epoch 400
   (0 before), λ_rd 2e3, λ_rg 1, λ_col 2e-2, the equations' loss forms, N_g 32,768 for long dresses / 16,384 otherwise;
   what the text leaves open (gradient clip, flip probability, collision ε) as `official`.
-- `ours`: `official` with this project's model options (`model.net.config`: flips, normals); AMP stays off (a flag,
-  `amp`, not measured on a GPU here).
+- `ours`: `official` with this project's normals options (`model.net.config`), measured better on demo-skirt
+  (README "Presets"); AMP stays off (a flag, `amp`, not measured on a GPU here).
 - `tiny`: small model, a few epochs, CPU tests.
 All are pydantic models that reject unknown fields; errors are one-line `FreeclothError`s.
 """

@@ -8,7 +8,7 @@ exists, the collision loss of the generated points against the posed body mesh (
 verts_xyz + faces).
 
 Augmentation per training frame, only on the generator's input and output (`model.net.condition`): a flip with
-probability `flip_prob` (`ModelConfig.flip`: the official posed-x flip or our mirror + left/right swap; the garment
+probability `flip_prob` (`ModelConfig.flip`: the official posed-x flip or the mirror + left/right swap; the garment
 is generated for the flipped body and flipped back, so the GT is unchanged) and one of the shards' condition sample
 sets (`step_condition_sets`).
 

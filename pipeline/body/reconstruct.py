@@ -2,9 +2,33 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numpy as np
 
 from pipeline.errors import FreeclothError
+
+
+@contextlib.contextmanager
+def _one_openmp_thread() -> Iterator[None]:
+    """The process's OpenMP default at one thread meanwhile (through torch, which shares the loaded libgomp).
+
+    pymeshlab's Poisson runs some OpenMP loops with the process default whatever its `threads` parameter, and libgomp's
+    thread pool does not survive fork: in a forked worker whose parent had run an OpenMP region (torch on 2 threads)
+    such a loop waits forever for the parent's threads. One thread also keeps the reconstruction deterministic.
+    """
+    try:
+        import torch
+    except ImportError:  # no torch: nothing else of ours starts an OpenMP pool
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def scan_mesh_from_points(
@@ -39,7 +63,8 @@ def scan_mesh_from_points(
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=p, v_normals_matrix=n))
     try:
-        ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), preclean=True, threads=1)
+        with _one_openmp_thread():
+            ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), preclean=True, threads=1)
     except pymeshlab.PyMeshLabException as e:
         raise FreeclothError(f"scan mesh: screened Poisson failed ({e})") from None
     mesh = ms.current_mesh()

@@ -292,7 +292,7 @@ class RayExecutor:
                     kw["object_store_memory"] = self.object_store_mb * 1024 * 1024
             try:
                 ray.init(address=self.address or "local", **kw)  # "local": never attach to someone's cluster
-            except ConnectionError as e:
+            except (ConnectionError, RuntimeError, ValueError) as e:
                 raise FreeclothError(f"--ray-address {self.address}: cannot connect ({one_line(e)})") from None
             self._started_here = True
         if self._gpus is None:
@@ -301,9 +301,14 @@ class RayExecutor:
 
     def subject_slots(self) -> int:
         """How many subjects to drive at once: the cluster's CPUs (a blocked stage task gives its CPU back, so more
-        subjects in flight would only hold more worker processes in memory)."""
+        subjects in flight would only hold more worker processes in memory). A local Ray is not started for this:
+        a fully cached run never starts it."""
+        import os
+
         import ray
 
+        if self.address is None and not ray.is_initialized():
+            return max(1, self.num_cpus or os.cpu_count() or 1)
         self.start()
         return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
