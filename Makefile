@@ -46,7 +46,7 @@ bench: install
 	$(BIN)/python benchmarks/train_step.py
 	$(BIN)/python benchmarks/view.py
 
-fidelity: install  ## hybrid vs deform-only, same budget, on demo-longdress + demo-skirt (CPU, ~15 min)
+fidelity: install  ## hybrid vs deform-only, 3 seeds, both protocols, on demo-longdress + demo-skirt (CPU, ~30 min)
 	$(BIN)/python benchmarks/fidelity.py
 
 clean:

@@ -1,7 +1,7 @@
 # The fidelity experiment (benchmarks/fidelity.py): hybrid FreeCloth vs its deform-only ablation (the paper's Ours*),
 # the same config and the same number of steps, 3 seeds each, on the demo subjects; sized for ~30 min on 2 cores.
 #
-# `train` holds model.train.config.TrainConfig overrides of the `tiny` preset (tiny widths, the `ours` options),
+# `train` holds model.train.config.TrainConfig overrides of the `tiny` preset (tiny widths),
 # `subjects` per-subject overrides, `variants` each variant's overrides (the first is the baseline of the comparison),
 # `steps` the training steps per run (the run stops there: a time box), `eval` model.eval.protocol.evaluate_run options
 # (both protocols; `frames` the first N test frames). N_g follows the garment (generated_points: garment): 8 x 64 x 64 =
@@ -15,6 +15,7 @@ train:
   log_every: 5
   generated_points: garment
   loss: {normal_start_epoch: 1}
+  model: {flip: posed-x}  # the official flip (`ours` too); `tiny` alone keeps the older mirror-swap
 steps: 120
 seeds: [0, 1, 2]
 subjects:

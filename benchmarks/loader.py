@@ -16,17 +16,21 @@ Sides (same frames of a demo subject's `shards` artifact, built first if missing
   barycentric blend of vtransf, and 4 x 2048 leg points re-sampled area-weighted on the posed and canonical part
   meshes; then the DataLoader's stacking. It is not charged for the per-subject constants the official item also
   returns and collates (cano_verts, body_bary, body_tris, default_mask) nor for pytorch3d's Meshes objects.
-- ours (bones): what `freecloth train` reads (`train_columns`: bones + scan), collated; then in the main process, on
-  the device, the work the model does there (model/train/data.py skin_vertices, model/net/surface.py
-  point_transforms, FreeCloth.condition of the `--preset` model config, default official) plus building body_pc.
+- ours (bones): what `freecloth train` reads (`train_columns`: bones + scan; shard schema 3, one float32 column per
+  vector component), collated; then in the main process, on the device, the work the model does there
+  (model/train/data.py skin_vertices, model/net/surface.py point_transforms, FreeCloth.condition of the `--preset`
+  model config, default official) plus building body_pc. skin_vertices and the blends keep a vertex-major memory
+  order, so ours' body_verts and transf are strided views (printed below), as training hands them to the model; the
+  official ones are contiguous. Ours also computes the per-point translations (the model needs them), which the
+  official item does not.
 - ours (ReSynth path): no bones, as for a ReSynth subject: the per-vertex table (xyz + transform) + scan are read,
   no skinning, the rest as above.
 Configurations: DataLoader workers 0 and 2; without and with a per-process cache of decoded frames (`--cache`), which
 BOTH sides then get (ours: FrameDataset(cache_mb); official: a dict of the arrays np.load decoded). First epoch = a
 fresh DataLoader (worker start-up included); steady = the later epochs (persistent workers). Page cache warm for all.
 Ratios are official time / our time for the same configuration, on wall time per batch and on CPU time per frame
-(all processes: on a shared machine wall times follow its load, printed; CPU time much less). Then a profile of
-where each side's CPU time goes.
+(all processes: on a shared machine wall times follow its load, printed; CPU time much less; the gc.collect() that
+shuts persistent workers down is not charged to either side). Then a profile of where each side's CPU time goes.
 
 Run: .venv/bin/python benchmarks/loader.py [--subject demo-skirt] [--epochs 4] [--threads 1] [--no-cache]
 """
@@ -284,6 +288,7 @@ class Timing:
 def time_side(side: Side, workers: int, epochs: int, batch: int, pin: bool) -> Timing:
     """Per batch: from asking the loader for it to its model-input tensors being ready on the device."""
     per_epoch: list[list[float]] = []
+    gc.collect()  # the previous run's garbage is not collected inside this one
     c0 = cpu_seconds()
     t0 = time.perf_counter()
     dl = loader_for(side.make_dataset(), side.collate, workers, 0, batch, pin)
@@ -300,8 +305,10 @@ def time_side(side: Side, workers: int, epochs: int, batch: int, pin: bool) -> T
         per_epoch.append(per)
         t0 = time.perf_counter()
     del dl, b
-    gc.collect()  # shuts the persistent workers down, so their CPU time is counted
-    cpu = (cpu_seconds() - c0) / frames
+    g0 = time.process_time()
+    gc.collect()  # shuts the persistent workers down, so their CPU time is counted ...
+    g = time.process_time() - g0  # ... but the heap walk itself (~0.1 s, the whole process's heap) is not loading
+    cpu = (cpu_seconds() - c0 - g) / frames
     later = [x for e in per_epoch[1:] for x in e]
     return Timing(float(np.mean(per_epoch[0])), float(np.median(later)) if later else float("nan"), cpu)
 
@@ -326,6 +333,8 @@ def check_equal(official: dict[str, torch.Tensor], ours: dict[str, torch.Tensor]
     print("  max |official - ours|: " + ", ".join(f"{k} {v:.1e}" for k, v in worst.items()))
     if max(worst.values()) > 1e-4:
         raise SystemExit(f"official and {name} do not deliver the same model input")
+    strided = [k for k in KEYS if not ours[k].is_contiguous()]
+    print(f"  {name}: strided views (not contiguous): {', '.join(strided) or 'none'}")
     normals = float((official["body_pc"][..., 6:] - ours["body_pc"][..., 6:]).abs().max())
     kind = "the same face normals" if normals < 1e-4 else "different normals (this preset's body normals)"
     print(f"  body_pc canonical normals: {kind}, max diff {normals:.1e}")

@@ -1,7 +1,7 @@
 """Preprocessing benchmark: the DAG on a demo subject in a fresh cache (anny's one-time model build excluded).
 
 Prints per-stage cold and warm times, N_d, the T_i round-trip error on random poses, the minimum garment-body
-clearance over every frame, SDF throughput and the cut-map accuracy.
+clearance over every frame, SDF throughput (both sign modes) and the cut-map accuracy.
 Run: .venv/bin/python benchmarks/preprocess.py [--subject demo-skirt] [--workers 2]
 """
 
@@ -75,10 +75,12 @@ def main() -> None:
 
         posed = model.pose(poses[0])
         pts = np.random.default_rng(0).uniform(posed.vertices.min(0), posed.vertices.max(0), (200_000, 3))
-        signed_distance(pts[:1000], posed.vertices, body["faces"])
-        t0 = time.perf_counter()
-        signed_distance(pts.astype(np.float32), posed.vertices, body["faces"])
-        print(f"SDF: {len(pts) / (time.perf_counter() - t0):,.0f} points/s")
+        for sign in ("winding", "normal"):  # the default, and the pseudo-normal sign (tests/test_sdf.py)
+            signed_distance(pts[:1000], posed.vertices, body["faces"], sign=sign)  # warm: kernel loaded, mesh cached
+            t0 = time.perf_counter()
+            signed_distance(pts.astype(np.float32), posed.vertices, body["faces"], sign=sign)
+            rate = len(pts) / (time.perf_counter() - t0)
+            print(f"SDF on the posed body ({len(body['faces'])} faces, sign={sign}): {rate:,.0f} points/s")
 
 
 if __name__ == "__main__":

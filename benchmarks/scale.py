@@ -1,8 +1,9 @@
 """Scale-out figures (issue 14), printed in one run.
 
 1. Preprocessing: the same K small subjects built from a cold cache to the shards (the whole DAG) by the local
-   executor (fork pool of 1 and 2 workers; subjects one after another) and by Ray (a local Ray of 1 and 2 CPUs;
-   subjects side by side). Every configuration does the same work and writes hash-identical artifacts (checked and
+   executor (1 and 2 workers: with several subjects, one forked process per subject, up to the worker count, each
+   running its DAG serially) and by Ray (a local Ray of 1 and 2 CPUs; every stage and frame a task, subjects side by
+   side). Every configuration does the same work and writes hash-identical artifacts (checked and
    printed). Figures: frames/s and subjects/min of the whole DAG (every stage, cold start of the pool / workers
    included; Ray's own start-up printed apart).
 2. Ray's overhead: start-up, and per task on warm workers (a bare no-op task, and a no-op item through
@@ -15,7 +16,7 @@
 The machine's load average is printed before and after: on a shared machine the scaling figures are not fair.
 The subjects use the demo source (procedural garments) unless --sim (cloth-simulated garments, much slower).
 
-Run: .venv/bin/python benchmarks/scale.py [--subjects 2] [--frames 6] [--epochs 2] [--sim]
+Run: .venv/bin/python benchmarks/scale.py [--subjects 2] [--frames 6] [--epochs 2] [--sim] [--garments skirt,dress]
 """
 
 from __future__ import annotations
@@ -58,13 +59,13 @@ def load() -> str:
     return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg()) + f" on {os.cpu_count()} cores"
 
 
-def make_subjects(folder: Path, k: int, frames: int, sim: bool) -> list[Path]:
+def make_subjects(folder: Path, k: int, frames: int, sim: bool, garments: tuple[str, ...]) -> list[Path]:
     out = []
     for i in range(k):
         text = MANIFEST.format(
             id=f"scale-{i}",
             gender=1.0 - 0.25 * i,
-            garment=GARMENTS[i % len(GARMENTS)],
+            garment=garments[i % len(garments)],
             mode="  mode: simulated\n" if sim else "",
             seed=i,
             walk=max(1, frames - 2),
@@ -133,7 +134,8 @@ def bench_preprocess(subjects, work: Path) -> tuple[list[tuple[str, float, float
         ref = ref or h
         same = same and h == ref
         rows.append((name, n_frames / wall, 60 * len(subjects) / wall))
-        print(f"  {name:<24} {wall:7.1f} s   ({load()})", flush=True)
+        per = ", ".join(f"{o.subject} {o.seconds:.0f} s" for o in out)
+        print(f"  {name:<24} {wall:7.1f} s   (per subject: {per}; {load()})", flush=True)
     return rows, same
 
 
@@ -194,18 +196,21 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=6, help="frames per subject")
     ap.add_argument("--epochs", type=int, default=2, help="training epochs (2 steps each on the small subjects)")
     ap.add_argument("--sim", action="store_true", help="cloth-simulated garments (issue 12's source)")
+    ap.add_argument("--garments", default=",".join(GARMENTS),
+                    help="garment types the subjects cycle through (one type: subjects of equal cost)")  # fmt: skip
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)
     from pipeline.subject import load_subject
 
-    print(f"scale benchmark: {args.subjects} subjects x {args.frames} frames, {'simulated' if args.sim else 'demo'} "
-          f"source; before: {load()}", flush=True)  # fmt: skip
+    garments = tuple(args.garments.split(","))
+    print(f"scale benchmark: {args.subjects} subjects x {args.frames} frames ({', '.join(garments)}), "
+          f"{'simulated' if args.sim else 'demo'} source; before: {load()}", flush=True)  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="freecloth-scale-") as tmp:
         work = Path(tmp)
         (work / "m").mkdir()
-        subjects = [load_subject(p) for p in make_subjects(work / "m", args.subjects, args.frames, args.sim)]
+        subjects = [load_subject(p) for p in make_subjects(work / "m", args.subjects, args.frames, args.sim, garments)]
         print("\n1. preprocessing, whole DAG from a cold cache:")
         rows, same = bench_preprocess(subjects, work)
         print(f"  {'':<24} {'frames/s':>9} {'subjects/min':>13}  vs 1 worker")
@@ -213,8 +218,8 @@ def main() -> None:
             ref = rows[0] if name.startswith("process") else rows[2]
             print(f"  {name:<24} {fps:9.3f} {spm:13.2f}  {fps / ref[1]:5.2f}x")
         print(f"  artifacts of all 4 configurations hash-identical: {'yes' if same else 'NO'}")
-        print("  (process pool: per-frame work in a fork pool, the other stages and subjects in turn; Ray: every")
-        print("   stage and frame a task, subjects side by side; goal >= 1.8x from 1 to 2 workers)")
+        print("  (process pool: one forked process per subject, up to the worker count, its DAG serial inside; Ray:")
+        print("   every stage and frame a task, subjects side by side; goal >= 1.8x from 1 to 2 workers)")
 
         print("\n2. Ray overhead (local Ray, 2 CPUs):", flush=True)
         o = bench_ray_overhead()

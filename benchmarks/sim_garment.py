@@ -51,15 +51,18 @@ def _pose_fn(model: AnnyBody):
     return fn
 
 
-def _spec(kind: str, overrides: dict) -> tuple[GarmentSpec, ScanSpec, int]:
-    """The sim-<kind> manifest's garment, scan and scan points, else the preset with the default simulation."""
+def _spec(kind: str, overrides: dict) -> tuple[GarmentSpec, ScanSpec, int, dict]:
+    """The sim-<kind> manifest's garment, scan, scan points and body phenotype, else the preset with the default
+    simulation on the default body."""
     try:
         subj = find_subject(f"sim-{kind}")
         spec, scan, n_scan = subj.garment_spec(), subj.frames.scan, subj.frames.scan_points
+        phenotype = subj.body.phenotype.model_dump()
     except Exception:  # no manifest for this type
         spec, scan, n_scan = GarmentSpec.preset(kind).model_copy(update={"mode": "simulated"}), ScanSpec(), 40000
+        phenotype = {}
     spec = spec.model_copy(update={"sim": spec.sim.model_copy(update=overrides)})
-    return spec, (scan if scan.mode == "fused" else ScanSpec(mode="fused")), n_scan
+    return spec, (scan if scan.mode == "fused" else ScanSpec(mode="fused")), n_scan, phenotype
 
 
 def _cutmap(model: AnnyBody, arrays: dict, rp: np.ndarray, cloth: np.ndarray, rest, spec, scan, n_scan: int) -> None:
@@ -84,10 +87,13 @@ def _walk(model: AnnyBody, arrays: dict, sim: ClothSim, draped: tuple, rp: np.nd
     walk = walk_cycle(model, n).poses
     drive = sequence_drive("walk", walk, rp, sim_p)
     sim.set_state(*draped)
-    t = time.process_time()
+    t, steps = time.process_time(), sim.steps
     cloth = run_drive(sim, drive, _pose_fn(model))
-    t = time.process_time() - t
-    print(f"walk: {len(drive.poses)} drive frames {t:.1f} s cpu = {t / len(drive.poses):.3f} s per frame per core")
+    t, steps = time.process_time() - t, sim.steps - steps
+    print(
+        f"walk: {len(drive.poses)} drive frames, {steps} solver steps, {t:.1f} s cpu = "
+        f"{t / steps * sim_p.substeps:.3f} s per simulated 1/{sim_p.fps:g} s ({sim_p.substeps} steps) per core"
+    )
     qs = [
         cloth_quality(c, rest.faces, rest_len, edges, model.pose(p).vertices, arrays["faces"], 0.005)
         for p, c in zip(walk, cloth, strict=True)
@@ -120,13 +126,13 @@ def main() -> None:
     ap.add_argument("--skip-walk", action="store_true")
     args = ap.parse_args()
     configure_warp_cache(default_cache_dir())
-    model = AnnyBody(cache_dir=default_cache_dir())
-    arrays = build_body_arrays(model)
-    rig = garment_rig(arrays)
-    rp = model.rest_pose()
-    posed = model.pose(rp)
     for kind in args.garments.split(","):
-        spec, scan, n_scan = _spec(kind, json.loads(args.sim))
+        spec, scan, n_scan, phenotype = _spec(kind, json.loads(args.sim))
+        model = AnnyBody(phenotype=phenotype, cache_dir=default_cache_dir())
+        arrays = build_body_arrays(model)
+        rig = garment_rig(arrays)
+        rp = model.rest_pose()
+        posed = model.pose(rp)
         sim_p = spec.sim
         rest = cloth_rest(rig, posed.vertices, posed.transforms, spec)
         print(

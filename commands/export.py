@@ -195,6 +195,14 @@ def _licence(subject: Any) -> tuple[str, str]:
     )
 
 
+def _column_doc(docs: dict[str, str], column: str) -> str:
+    """A column's meaning; a vector component (shard schema 3: ``xyz_1``) gets its vector's, with the component."""
+    base, _, k = column.rpartition("_")
+    if column not in docs and base in docs and k.isdigit():
+        return f"{docs[base]}: component {k}"
+    return docs.get(column, "")
+
+
 def _md_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
@@ -232,8 +240,8 @@ def dataset_card(subject: Any, arts: dict[str, Artifact], root: Path) -> str:
     out.append(
         "\n## Units and axes\n\nfloat32, metres, right-handed world frame: **Z up, the body faces −Y, its left "
         "is +X**. Normals have unit length. Transforms are stored 3 × 4 row-major [R | t] (the 4th row is 0 0 0 1) "
-        "and take canonical (rest-pose) points to posed ones. Vector columns are fixed-size lists (in DuckDB "
-        "`xyz[1]` is x).\n"
+        "and take canonical (rest-pose) points to posed ones. In the point tables a vector is one float32 column per "
+        "component: `xyz_0, xyz_1, xyz_2` are x, y, z and `transform_<4r + c>` is row r, column c of [R | t].\n"
     )
     out.append(
         "\n## Tables\n\nFiles `<split>/frames.parquet` and `<split>/<table>-<k>.parquet` (row group g of every "
@@ -242,7 +250,7 @@ def dataset_card(subject: Any, arts: dict[str, Artifact], root: Path) -> str:
     for t, cols in _schemas(root).items():
         out.append(f"\n### {t}\n\n{TABLE_DOCS[t]}.\n\n")
         docs = COLUMN_DOCS[t]
-        out.append(_md_table(("column", "type", "meaning"), [(c, f"`{ty}`", docs.get(c, "")) for c, ty in cols]))
+        out.append(_md_table(("column", "type", "meaning"), [(c, f"`{ty}`", _column_doc(docs, c)) for c, ty in cols]))
     parts = ", ".join(f"{p.value} {p.name.lower()}" for p in Part)
     for rel, title in (("subject.npz", "subject.npz (per-subject constants)"), ("cutmap/cutmap.npz", "cutmap.npz")):
         arrays = _arrays(root / rel)

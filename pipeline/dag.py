@@ -228,7 +228,7 @@ STAGES = (
     ),
     Stage(
         "segment",
-        "1",
+        "2",  # 2: one welded surface: the garment's rim at half its step, contact spots kept (issue 12)
         ("body", "frames", "render"),
         segment_params,
         "pipeline.stages.segment:run_segment",
@@ -247,8 +247,9 @@ STAGES = (
     Stage(
         "shards",
         # 5: Parquet page checksums + per-row-group column CRCs (shard schema 2); 6: the condition sample-set pool
-        # (leg_pool_face / leg_pool_bary) in subject.npz and the garment type in subject.json (issue 11)
-        "6",
+        # (leg_pool_face / leg_pool_bary) in subject.npz and the garment type in subject.json (issue 11); 7: shard
+        # schema 3, vectors as flat float32 component columns (issue 11: faster to decode than fixed-size lists)
+        "7",
         ("body", "frames", "cutmap"),
         _shard_params,
         "pipeline.stages.shards:run_shards",

@@ -3,8 +3,6 @@ scene with exact ground truth, and on the anny demo frames (skirt, dress, long d
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -214,19 +212,11 @@ def test_demo_frames(kind: str, body_model, demo_body: dict) -> None:  # type: i
     from pipeline.sources.demo.scan import build_frame
 
     frame = build_frame(body_model, demo_body, body_model.rest_pose(), GarmentSpec.preset(kind), 20000, 0)
-    t0 = time.perf_counter()
     views = render_views(frame["scan_vertices"], frame["scan_faces"], resolution=1024)
-    t1 = time.perf_counter()
     no_gt = {k: v for k, v in frame.items() if k not in ("bp_gt_label", "scan_face_label", "scan_label")}
     masks = GeometricSegmenter().segment(views, no_gt, demo_body)
-    t2 = time.perf_counter()
     res = compute_cutmap(views, masks, no_gt, demo_body)
-    t3 = time.perf_counter()
     acc = cutmap_accuracy(res["labels"], frame["bp_gt_label"])
-    print(
-        f"{kind}: render {t1 - t0:.2f}s segment {t2 - t1:.2f}s cutmap {t3 - t2:.2f}s "
-        + " ".join(f"{k}={v:.4f}" for k, v in acc.items())
-    )
     assert acc["iou_generated"] >= 0.90
     assert acc["accuracy"] >= 0.95
     counts = res["counts"]

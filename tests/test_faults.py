@@ -86,7 +86,7 @@ def test_kill_9_inside_every_stage_then_rerun(fresh, demo_pipeline) -> None:
     for stage in STAGES:
         p = _cli(cache, manifests)
         deadline = time.time() + 120
-        while time.time() < deadline and not list((cache / "tmp").glob(f"{stage}-{p.pid}-*")):
+        while time.time() < deadline and not list((cache / "tmp").glob(f"{stage}-@*-{p.pid}-*")):
             if p.poll() is not None:
                 pytest.fail(f"the run ended before {stage} started: {p.communicate()[1][-500:]}")
             time.sleep(0.005)

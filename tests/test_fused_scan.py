@@ -182,3 +182,31 @@ def test_poisson_in_a_forked_worker_after_openmp_in_the_parent() -> None:
             assert pool.apply_async(_poisson_job, (p,)).get(timeout=60) > 1000
     finally:
         torch.set_num_threads(n)
+
+
+def test_the_welded_rim_of_a_fused_dress_sits_at_half_its_step(body_model) -> None:  # type: ignore[no-untyped-def]
+    """A small fused demo dress at the rest pose (the issue's goal: generated IoU >= 0.95, deformed >= 0.90 against the
+    GT the segmenter never reads). Without the half-step rule the mask keeps the weld's fillet between the skirt's
+    rim and the bodice (measured: deformed IoU 0.886, mask IoU 0.987 / 0.986; with it 0.914, 0.992 / 0.991)."""
+    from pipeline.body.arrays import build_body_arrays
+    from pipeline.sources.demo.garments import GarmentSpec
+    from pipeline.sources.demo.scan import build_frame
+    from pipeline.stages.cutmap import compute_cutmap, cutmap_accuracy
+
+    body = build_body_arrays(body_model, 256)
+    spec = ScanSpec(mode="fused", capture_points=40_000, poisson_depth=7)
+    frame = build_frame(body_model, body, body_model.rest_pose(), GarmentSpec.preset("dress"), 4000, 0, spec)
+    views = render_views(frame["scan_vertices"], frame["scan_faces"], resolution=384)
+    gt = gt_loose_masks(views, frame["scan_face_label"])
+    no_gt = {k: v for k, v in frame.items() if k not in ("bp_gt_label", "scan_face_label", "scan_label")}
+    scores = {}
+    for step_edge in (True, False):
+        seg = GeometricSegmenter(GeometricParams(step_edge=step_edge))
+        masks = seg.segment(views, no_gt, body)
+        assert not seg.last_layers  # one welded surface
+        acc = cutmap_accuracy(compute_cutmap(views, masks, no_gt, body)["labels"], frame["bp_gt_label"])
+        scores[step_edge] = (min(mask_iou(masks[n], gt[n]) for n in views), acc["iou_generated"], acc["iou_deformed"])
+    mask, gen, dfm = scores[True]
+    assert gen >= 0.95 and dfm >= 0.90 and mask > 0.99, scores
+    old_mask, old_gen, old_dfm = scores[False]
+    assert dfm > old_dfm + 0.015 and mask > old_mask + 0.003 and gen > old_gen, scores

@@ -118,6 +118,8 @@ def _rewrite(p: Path, table: pa.Table, drift: str, rng: np.random.Generator) -> 
         col = table[names[k]]
         if pa.types.is_fixed_size_list(col.type):
             to = pa.list_(pa.float64(), col.type.list_size)
+        elif pa.types.is_floating(col.type):  # the point vectors' component columns (shard schema 3)
+            to = pa.float64()
         else:
             to = pa.large_string() if pa.types.is_string(col.type) else pa.int64()
         return table.set_column(k, names[k], col.cast(to))

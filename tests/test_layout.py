@@ -19,31 +19,33 @@ ROOT = Path(__file__).resolve().parents[1]
 # Keys of the demo DAG planned before the restructure into engine / body / sources / stages (issue 10). A change of
 # these means a stage's params or version changed: bump deliberately and update them together.
 # shards: v5 (Parquet page checksums + column CRCs), then v6 (issue 11: the condition sample-set pool in subject.npz
-# and the garment type, now also a shards param, in subject.json); body … cutmap unchanged.
+# and the garment type, now also a shards param, in subject.json), then v7 (issue 11: shard schema 3, flat float32
+# component columns for the loader's decode speed). segment: v2 (issue 12: welded scans' garment rim at half its
+# step; exact demo masks unchanged), so cutmap and shards keys follow; body … render unchanged.
 DEMO_KEYS = {
     "demo-skirt": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
         "frames": "874dfb5c4440642cf4fcefa62e2540d71c4a16920f104739bd202b78e5ce0095",
         "render": "fbf13a98b99298012f6837f1628cae40d09baaa6195d528cfd41aa55ac9936a7",
-        "segment": "3c86cdb940cc39b09dfb97423e03326d8e6736055c2d18c9afe4bfdd634402b1",
-        "cutmap": "d71b33de4a61d05699880c3ac5741f861a6e43a51a27cf9e87aebf373867cfbf",
-        "shards": "faeec99db614ec4a7aeb19b53463c47480d62237ae9f001d03b3ac29d6bc8800",
+        "segment": "092996bebd6068c1be8a601548c26209219414c8c881a13e002ab5eacc082325",
+        "cutmap": "0f0f8205b4b8b82a41a8393b66acf730cad84b075ead2cd8c9af1cd4876b9055",
+        "shards": "a1116701df2bd04fabfe77f6cefb444e43b53046e5b701e0cb94327da702cad6",
     },
     "demo-dress": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
         "frames": "55c4fca83f736b5ae13ac1aa98a748bb94bfe4a9ae39c7512fd4c689cebe3981",
         "render": "801472c8962eca6ca4ddc641acb915a49c568b296bba52c51671e2287a57dda9",
-        "segment": "d0a1d90f9bbc5a7c697454cd59708b0cca2a12187477fbfb77badc27121ef562",
-        "cutmap": "a0d5121deccd82b55b5136313cd9bca0e724abfd11d3618355207f3097f86ae5",
-        "shards": "040317f12e9360c1bbab84453ccbfba0a6e63eab024dac80d037bbab1d00906a",
+        "segment": "77d50632815a938405795ed43bdf67d2395de79c63e8aab5ef1247e25d219f24",
+        "cutmap": "68125b379c1dce919f0378fc77e91d76105874808bb6e3ae64f5f25023b0e942",
+        "shards": "15e46a2cfc3a748637411e9c5f62f8fae7d702e2f77aa342454a80fc78382c7c",
     },
     "demo-longdress": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
         "frames": "6d02ee4b17d79f6dabbfa388e6d2da9549bababbb53b5107716fd1f6c47f0f18",
         "render": "7f5cff10d26f815cc5aad6f0bca1441d1dd7cc5223e91ba294eced1d3d46a9d4",
-        "segment": "8fcee99bfcad6148bcd587feafb95a0e2dfecdfa0b0017ab643d56809d9b3cb0",
-        "cutmap": "2eeaa88dfad86229ddb24c09abada626942803494105df1eb07fb06d2af17857",
-        "shards": "d7d211f9ef03803b8e110e0bb81688811b41dc3eed4e02afd45270c19e63a5f6",
+        "segment": "e0471cfbd12a1169ba0228cbf0716f5c4b96296372cde2d0ea303eaed989d533",
+        "cutmap": "ffbf511a2bd4278f9c9e863d4b067a0e2dd52043d88b4cb7b0dc4952a4cafa51",
+        "shards": "18543f630bd3868f1576ebe37e71b8f1cba421cf570aabde4b337a5d7a8e47ec",
     },
 }
 

@@ -11,7 +11,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -132,9 +131,7 @@ def test_status_gc_and_lineage_after_a_parameter_change(demo_pipeline, tmp_path:
     _write_manifest(manifests, vote_radius=0.02)
     s1 = load_subject(mpath)
     plan1 = {p.stage.name: p.key for p in PIPELINE.plan(s1, ["shards"])}
-    t0 = time.perf_counter()
     r = _cli(["status", "test-skirt", "--json"], cache.root, manifests)
-    print(f"status on a warm cache (CLI, one subject): {time.perf_counter() - t0:.2f} s")
     assert r.returncode == 1
     rows = {row["stage"]: row for row in json.loads(r.stdout)["stages"]}
     assert {n: row["state"] for n, row in rows.items()} == {
@@ -362,8 +359,7 @@ def test_gc_keep_broken_manifests_unknown_subjects_and_runs(tmp_path: Path) -> N
 @pytest.fixture(scope="module")
 def exported(demo_pipeline, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("export") / "test-skirt"
-    res = export_subject(demo_pipeline["cache"], demo_pipeline["subject"], out)
-    print(f"export of the small demo subject: {res.files} files, {res.bytes / 1e6:.1f} MB in {res.seconds:.2f} s")
+    export_subject(demo_pipeline["cache"], demo_pipeline["subject"], out)
     return out
 
 
@@ -408,11 +404,11 @@ def test_export_reads_in_pyarrow_and_duckdb(demo_pipeline, exported: Path) -> No
             ref = pa.concat_tables([pq.read_table(p) for p in sorted((art / split).glob(f"{t}-*.parquet"))])
             assert got.num_rows == counts[t] and got.equals(ref), (split, t)
             assert con.execute(f"SELECT count(*) FROM '{exported}/{split}/{t}-*.parquet'").fetchone()[0] == counts[t]
-    q = f"SELECT frame, avg(xyz[3]) AS z, count(*) FROM '{exported}/test/scan-*.parquet' GROUP BY frame ORDER BY frame"
+    q = f"SELECT frame, avg(xyz_2) AS z, count(*) FROM '{exported}/test/scan-*.parquet' GROUP BY frame ORDER BY frame"
     got = np.asarray(con.execute(q).fetchall(), np.float64)
     t = pa.concat_tables([pq.read_table(p) for p in sorted((art / "test").glob("scan-*.parquet"))])
     frame = t["frame"].to_numpy()
-    z = t["xyz"].combine_chunks().flatten().to_numpy().reshape(-1, 3)[:, 2]
+    z = t["xyz_2"].to_numpy()
     ref = [(f, z[frame == f].astype(np.float64).mean(), (frame == f).sum()) for f in np.unique(frame)]
     np.testing.assert_allclose(got, np.asarray(ref), rtol=1e-6)
 
@@ -459,7 +455,8 @@ def test_export_loads_with_hf_datasets(demo_pipeline, exported: Path, tmp_path: 
     assert got["train"] == rows["train"]["scan"] and got["test"] == rows["test"]["scan"]
     first = pq.read_table(sorted((exported / "test").glob("scan-*.parquet"))[0]).slice(0, 1).to_pylist()[0]
     assert got["first"]["frame"] == first["frame"] and got["first"]["label"] == first["label"]
-    np.testing.assert_allclose(got["first"]["xyz"], first["xyz"], rtol=1e-7)
+    xyz = [f"xyz_{k}" for k in range(3)]  # shard schema 3: one column per component
+    np.testing.assert_allclose([got["first"][c] for c in xyz], [first[c] for c in xyz], rtol=1e-7)
 
 
 def test_export_refuses_a_busy_folder_and_a_tampered_artifact(demo_pipeline, exported: Path, tmp_path: Path) -> None:

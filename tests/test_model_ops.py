@@ -193,18 +193,31 @@ def test_chamfer_match_both_directions() -> None:
     assert torch.allclose(ops.chamfer_distance(a, a), torch.zeros(2))
 
 
-def test_barycentric_interpolate_reproduces_linear_functions() -> None:
+@pytest.mark.parametrize("layout", ["batch-major", "vertex-major"])
+def test_bary_interpolate_reproduces_linear_functions(layout: str) -> None:
+    """model.net.surface.bary_interpolate (the one barycentric blend of the model): the CPU sparse product on either
+    memory layout and the gather path (float16) against an affine field, and its gradient w.r.t. the values."""
+    from model.net.surface import bary_interpolate
+
     verts = _rand(2, 20, seed=14)
     feats = torch.cat([verts @ torch.tensor([[1.0], [2.0], [-3.0]]) + 0.5, verts], dim=-1)  # affine in xyz
+    if layout == "vertex-major":  # a (B, V, C) view of (V, B, C) storage, as model.train.data.skin_vertices gives
+        feats = feats.transpose(0, 1).contiguous().transpose(0, 1)
     g = torch.Generator().manual_seed(15)
     tri = torch.randint(0, 20, (30, 3), generator=g)
     bary = torch.rand(30, 3, generator=g)
     bary = bary / bary.sum(-1, keepdim=True)
-    out = ops.barycentric_interpolate(feats, tri, bary)
     points = (verts[:, tri] * bary[None, ..., None]).sum(-2)
+    want = torch.cat([points @ torch.tensor([[1.0], [2.0], [-3.0]]) + 0.5, points], dim=-1)
+    out = bary_interpolate(feats, tri, bary)
     assert out.shape == (2, 30, 4)
-    assert torch.allclose(out[..., 1:], points, atol=1e-6)
-    assert torch.allclose(out[..., 0], points @ torch.tensor([1.0, 2.0, -3.0]) + 0.5, atol=1e-5)
+    assert torch.allclose(out, want, atol=1e-5)
+    half = bary_interpolate(feats.half(), tri, bary)  # the gather path
+    assert half.dtype == torch.float16 and torch.allclose(half.float(), want, atol=2e-2)
+    x = feats.detach().requires_grad_(True)
+    (bary_interpolate(x, tri, bary) * torch.arange(4.0)).sum().backward()
+    grad = torch.zeros(20).index_add_(0, tri.reshape(-1), bary.reshape(-1))  # d out / d value = sum of its weights
+    assert torch.allclose(x.grad, grad[None, :, None] * torch.arange(4.0), atol=1e-6)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

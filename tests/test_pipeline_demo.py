@@ -62,8 +62,8 @@ def test_shards_hold_every_frame_and_the_cutmap(demo_pipeline) -> None:
     assert meta["cutmap_key"] == res["cutmap"].key
     # the per-point transforms in the shards take canonical body points to the posed ones (T_i p_c = x)
     t = pq.read_table(art.path / "train" / "body-000.parquet", filters=[("frame", "=", 2)])
-    T = np.asarray(t["transform"].to_pylist(), np.float32).reshape(-1, 3, 4)
-    xyz = np.asarray(t["xyz"].to_pylist(), np.float32)
+    T = np.stack([t[f"transform_{k}"].to_numpy() for k in range(12)], axis=1).reshape(-1, 3, 4)  # shard schema 3
+    xyz = np.stack([t[f"xyz_{k}"].to_numpy() for k in range(3)], axis=1)
     pc = sub["bp_canonical"]
     np.testing.assert_allclose(np.einsum("nij,nj->ni", T[:, :, :3], pc) + T[:, :, 3], xyz, atol=1e-5)
 
@@ -98,18 +98,15 @@ def _cli(args: list[str], cache: Path, manifests: Path) -> subprocess.CompletedP
 def test_cli_warm_run_inspect_verify(demo_pipeline) -> None:
     cache = demo_pipeline["cache"].root
     manifests = demo_pipeline["manifest"].parent
-    t0 = time.perf_counter()
     r = _cli(["preprocess", "subject", "test-skirt"], cache, manifests)
-    warm = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr
     assert "nothing to do" in r.stdout
     assert sum(line.split()[1:2] == ["cached"] for line in r.stdout.splitlines()) == 6
-    print(f"warm preprocess: {warm:.2f} s")
     r = _cli(["inspect", "--json"], cache, manifests)
     rows = json.loads(r.stdout)
     assert {row["stage"] for row in rows} >= {"body", "frames", "render", "segment", "cutmap", "shards"}
     r = _cli(["inspect", "test-skirt/shards"], cache, manifests)
-    assert r.returncode == 0 and "row groups" in r.stdout and "xyz: fixed_size_list<element: float>[3]" in r.stdout
+    assert r.returncode == 0 and "row groups" in r.stdout and "xyz_0: float not null" in r.stdout
     r = _cli(["cutmap", "test-skirt", "--viz"], cache, manifests)
     assert r.returncode == 0 and "IoU generated" in r.stdout
     png = Path(r.stdout.strip().splitlines()[-1].split(": ", 1)[1])

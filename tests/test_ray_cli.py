@@ -3,14 +3,22 @@ pool's retry / one-line failure contract, which the Ray executor shares (tests/t
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
+from pydantic import BaseModel
 
+from pipeline.engine.batch import run_subjects
+from pipeline.engine.cache import Cache, NullReporter, Pipeline, Stage, StageContext
 from pipeline.engine.executors import LocalExecutor, TaskFailed, make_executor
+from pipeline.engine.io import write_json
 from pipeline.errors import FreeclothError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,3 +100,89 @@ def test_ray_task_resources_and_a_missing_ray(monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(FreeclothError, match=r"Ray is not installed \(pip install 'freecloth\[ray\]'\)"):
         RayExecutor().start()
+
+
+# ------------------------------------------------------------------------ local executor: subjects side by side
+@dataclass
+class _Subj:
+    id: str
+    folder: str
+
+
+class _P(BaseModel):
+    id: str
+    folder: str
+
+
+def _meet_stage(ctx: StageContext) -> dict[str, Any]:
+    """Subjects 'a' and 'b' each wait for the other's mark: they finish only when they run at the same time.
+    'bad' fails on frame 1 of its per-frame work."""
+    me, root = ctx.params.id, Path(ctx.params.folder).parent
+    (root / f"{me}.running").write_text(str(os.getpid()))
+    ctx.reporter.stage_total("m", 2)
+    if me == "bad":
+        ctx.map(_square_or_fail, [(3, str(root))], labels=["frame 1"])
+    other = {"a": "b", "b": "a"}.get(me)
+    deadline = time.monotonic() + 6  # a fork starts in well under a second
+    while other and not (root / f"{other}.running").exists():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{me}: {other} never ran beside me")
+        time.sleep(0.05)
+    ctx.reporter.stage_advance("m", 2)
+    write_json(ctx.out_dir / "out.json", {"pid": os.getpid()})
+    return {}
+
+
+def test_local_executor_runs_subjects_side_by_side_in_processes(tmp_path) -> None:
+    pipe = Pipeline([Stage("m", "1", (), lambda s: _P(id=s.id, folder=s.folder), _meet_stage, ("out.json",))])
+    cache = Cache(tmp_path / "cache")
+    subjects = [_Subj(sid, str(tmp_path / sid)) for sid in ("a", "bad", "b")]
+
+    class Rec(NullReporter):
+        def __init__(self) -> None:
+            self.done: dict[str, int] = {}
+
+        def stage_advance(self, stage: str, n: int = 1) -> None:
+            self.done[stage] = self.done.get(stage, 0) + n
+
+    rec = Rec()
+    out = {o.subject: o for o in run_subjects(pipe, subjects, cache, ["m"], LocalExecutor(2, retries=1), rec)}
+    assert out["bad"].results is None
+    assert out["bad"].error == "subject bad, stage m, frame 1: RuntimeError: item 3 failed (2 tries)"
+    pids = {json.loads(out[s].results["m"].artifact.file("out.json").read_text())["pid"] for s in ("a", "b")}
+    assert len(pids) == 2 and os.getpid() not in pids  # two forked subject processes, at the same time
+    assert rec.done == {"a/m": 2, "b/m": 2}  # progress from the children reaches the parent's reporter
+    assert sorted(p.name for p in (cache.root / "refs").iterdir()) == ["a", "b"]
+    assert list((cache.root / "tmp").iterdir()) == []
+    # parallel=1: one subject after another, so 'a' waits for 'b' in vain and fails in one line
+    (tmp_path / "b.running").unlink()
+    (tmp_path / "a.running").unlink()
+    out = run_subjects(pipe, subjects[:1], Cache(tmp_path / "c2"), ["m"], LocalExecutor(2), rec, parallel=1)
+    assert out[0].error == "subject a, stage m: RuntimeError: a: b never ran beside me"
+
+
+def test_temp_folders_of_other_hosts_are_kept_until_old(tmp_path) -> None:
+    """On a cluster's shared cache another node's pid cannot be checked from here: its temp folder is stale only
+    when untouched for a day; this host's are checked by pid (dead -> stale), and pre-host names too."""
+    from pipeline.engine.cache import FOREIGN_TMP_STALE_S, HOST, parse_tmp_name
+
+    cache = Cache(tmp_path / "cache")
+    mine = cache.new_tmp("frames")
+    assert parse_tmp_name(mine.name) == (HOST, os.getpid()) and "-@" in mine.name
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    tmp = cache.root / "tmp"
+    names = {
+        "mine_dead": f"old-frames-@{HOST}-{dead_pid}-0badc0de",
+        "legacy_dead": f"frames-{dead_pid}-0badc0de",
+        "foreign_fresh": f"frames-@node7.cluster-{os.getpid()}-00000001",
+        "foreign_old": f"gc-frames-@node7.cluster-{dead_pid}-00000002",
+    }
+    for n in names.values():
+        (tmp / n).mkdir()
+    old = time.time() - FOREIGN_TMP_STALE_S - 60
+    os.utime(tmp / names["foreign_old"], (old, old))
+    assert parse_tmp_name(names["foreign_old"]) == ("node7.cluster", dead_pid)
+    stale = {p.name for p in cache.stale_tmp()}
+    assert stale == {names["mine_dead"], names["legacy_dead"], names["foreign_old"]}
+    assert mine.name not in stale

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -269,17 +267,3 @@ def test_mesh_render_outputs() -> None:
     assert int(out.mask[0].sum()) == 20 * 20  # 0.4 m at 0.02 m/px
     obj = render_mesh_normals(mesh.vertices, mesh.faces, cam, "right", smooth=False, normal_frame="object")
     assert torch.allclose(obj.normal[obj.mask], torch.tensor([-1.0, 0.0, 0.0]), atol=1e-6)  # right sees -X
-
-
-def test_speed_print() -> None:
-    """Speed figure for the log (no timing assert): 50k points at 512², r = 3 px (REFERENCE §6: ≈ 64 ms)."""
-    pts, nrm = _sphere_points(50_000, 0.5)
-    cam = PinholeCamera.resynth(512)
-    render_points(pts, nrm, cam, radius=3.0)
-    times = []
-    for _ in range(5):
-        t = time.perf_counter()
-        out = render_points(pts, nrm, cam, radius=3.0)
-        times.append(time.perf_counter() - t)
-    assert out.mask.any()
-    print(f"\nrender_points 50k @ 512², r=3: median {1e3 * sorted(times)[2]:.1f} ms (min {1e3 * min(times):.1f} ms)")

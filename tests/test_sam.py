@@ -12,7 +12,6 @@ official export's bug (crop baked to a 683x1024 dummy).
 from __future__ import annotations
 
 import hashlib
-import time
 import warnings
 from pathlib import Path
 
@@ -121,6 +120,29 @@ def _export(module: torch.nn.Module, args: tuple, path: Path, names: list[str], 
     return path
 
 
+def export_tiny_sam(folder: Path) -> tuple[Path, Path]:
+    """The tiny encoder (padded 1024² contract, input 'x') and decoder as ONNX files in `folder`: what a user's
+    exported SAM pair looks like to the segment stage (tests/test_sim_pipeline.py, benchmarks/sam_path.py)."""
+    enc = _export(
+        _PaddedEncoder(_Core()), (torch.zeros(1, 3, 1024, 1024),), folder / "enc.onnx", ["x"], ["image_embeddings"], {}
+    )
+    return enc, _export_decoder(folder / "dec.onnx")
+
+
+def _export_decoder(path: Path) -> Path:
+    dec_args = (
+        torch.zeros(1, 256, 64, 64),
+        torch.zeros(1, 2, 2),
+        torch.tensor([[1.0, -1.0]]),
+        torch.zeros(1, 1, 256, 256),
+        torch.zeros(1),
+        torch.tensor([1500.0, 2250.0]),
+    )
+    names = ["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"]
+    dyn = {"point_coords": {1: "num_points"}, "point_labels": {1: "num_points"}}
+    return _export(_Decoder(), dec_args, path, names, ["masks", "iou_predictions", "low_res_masks"], dyn)
+
+
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("sam_onnx")
@@ -136,22 +158,7 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         ["image_embeddings"],
         {"input_image": {0: "image_height", 1: "image_width"}},
     )
-    dec_args = (
-        torch.zeros(1, 256, 64, 64),
-        torch.zeros(1, 2, 2),
-        torch.tensor([[1.0, -1.0]]),
-        torch.zeros(1, 1, 256, 256),
-        torch.zeros(1),
-        torch.tensor([1500.0, 2250.0]),
-    )
-    dec = _export(
-        _Decoder(),
-        dec_args,
-        d / "dec.onnx",
-        ["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"],
-        ["masks", "iou_predictions", "low_res_masks"],
-        {"point_coords": {1: "num_points"}, "point_labels": {1: "num_points"}},
-    )
+    dec = _export_decoder(d / "dec.onnx")
     small = _export(
         _PaddedEncoder(core), (torch.zeros(1, 3, 512, 512),), d / "enc_512.onnx", ["x"], ["image_embeddings"], {}
     )
@@ -482,34 +489,6 @@ def test_segment_with_prompts_rounds(sam: SamOnnx) -> None:
     np.testing.assert_array_equal(one, first.mask)
     empty = segment_with_prompts(sam, img, np.zeros_like(prior), negative)
     assert empty.shape == prior.shape and not empty.any()
-
-
-def test_timings_with_small_models(sam: SamOnnx) -> None:
-    prior, negative = _scene()
-    img = _image(*prior.shape, seed=9)
-    sam.embed(img)
-    n = 5
-    t0 = time.perf_counter()
-    for _ in range(n):
-        emb = sam.embed(img)
-    t_embed = (time.perf_counter() - t0) / n
-    pts, lbl = choose_prompts(prior, negative, seed=0)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        sam.predict(emb, pts, lbl)
-    t_pred = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    for _ in range(n):
-        choose_prompts(prior, negative, seed=0)
-    t_choose = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    segment_with_prompts(sam, img, prior, negative, embedding=emb)
-    t_seg = time.perf_counter() - t0
-    print(
-        f"\n[sam tiny models, 600x900] embed {t_embed * 1e3:.1f} ms, predict (decode+postprocess) "
-        f"{t_pred * 1e3:.1f} ms, choose_prompts {t_choose * 1e3:.1f} ms, segment_with_prompts (2 rounds, cached "
-        f"embedding) {t_seg * 1e3:.1f} ms"
-    )
 
 
 def test_sam_backend_through_the_dag_and_cli(models: dict[str, Path], demo_pipeline, tmp_path: Path) -> None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -144,15 +142,12 @@ def test_batched_body_sdf(body_model: AnnyBody) -> None:
         model(x[0])
 
 
-def test_sdf_speed_on_body_is_printed(body_model: AnnyBody) -> None:
+def test_sdf_on_body_is_finite(body_model: AnnyBody) -> None:
+    """Both sign modes on the whole body give finite distances (throughput: benchmarks/preprocess.py)."""
     v, f = body_model.canonical_vertices, body_model.faces
     p = np.random.default_rng(6).uniform(v.min(0) - 0.05, v.max(0) + 0.05, (100_000, 3)).astype(np.float32)
     for sign in ("winding", "normal"):
-        signed_distance(p[:10], v, f, sign=sign)  # warm: kernel loaded, mesh cached
-        t0 = time.perf_counter()
         sdf, _ = signed_distance(p, v, f, sign=sign)
-        dt = time.perf_counter() - t0
-        print(f"\nSDF on anny ({len(f)} faces, sign={sign}): {len(p) / dt:,.0f} points/s")
         assert np.isfinite(sdf).all()
 
 

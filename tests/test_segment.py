@@ -256,3 +256,34 @@ def test_loose_surface_fused_with_the_top(scene: tuple[dict, dict, dict]) -> Non
         assert mask_iou(m, gt[name]) > 0.85
         z = views[name]["point"][..., 2]
         assert not np.any(m & views[name]["hit"] & (z > 0.30 + 0.09))  # the waist is at z = 0.30
+
+
+def test_half_step_places_a_blurred_rim_at_half_its_height() -> None:
+    """A garment rim 20 mm off a near-body layer at 8 mm, blurred into a linear ramp over rows 40..60: the edge lands
+    at the middle of the ramp; away from the layer (the garment's own folds) nothing is dropped."""
+    from pipeline.stages.segment_geometric import half_step
+
+    rows = np.arange(100, dtype=np.float32)[:, None] * np.ones((1, 30), np.float32)
+    d = np.clip(0.008 + (rows - 40) / 20 * 0.012, 0.008, 0.020).astype(np.float32)  # layer above row 40
+    d[80:, :] -= 0.006 * (np.arange(30) % 2)[None, :]  # folds far from the layer: kept whatever their distance
+    hit = np.ones_like(d, dtype=bool)
+    region = d >= 0.0095  # what growth over the bound keeps: most of the ramp
+    out = half_step(region, hit, d, 0.008, window=15)
+    first = int(np.argmax(out.any(axis=1)))
+    assert abs(first - 50) <= 1 and np.all(out[first:]) and not out[:first].any()
+    assert np.array_equal(half_step(region, hit, d, 0.008, window=0), region)
+
+
+def test_continuous_holes_fill_contact_spots_not_occluders() -> None:
+    """Two holes in a mask on a plane: one the same surface (cloth resting on the body, too close to count as cloth),
+    one a hand 5 cm in front of it (an occlusion edge all around): only the first is filled."""
+    from pipeline.stages.segment_geometric import continuous_holes
+
+    depth = np.full((60, 80), 1.0, np.float32) + np.linspace(0, 0.002, 80, dtype=np.float32)[None]
+    region = np.ones(depth.shape, dtype=bool)
+    region[10:20, 10:20] = False  # contact spot
+    region[30:45, 40:60] = False  # hand
+    depth[30:45, 40:60] -= 0.05
+    out = continuous_holes(~region, region, depth, step=0.01)
+    assert out[10:20, 10:20].all() and not out[30:45, 40:60].any()
+    assert continuous_holes(~region, region, depth, step=0.1)[30:45, 40:60].all()  # 5 cm is no edge at a 10 cm step

@@ -59,7 +59,7 @@ def test_round_trip(shard_root: Path) -> None:
             np.testing.assert_array_equal(got[k], want[k])
         np.testing.assert_array_equal(got["body_transform"], want["body_transform"][:, :3])
         np.testing.assert_array_equal(got["verts_transform"], want["verts_transform"][:, :3])
-        assert not got["body_xyz"].flags.writeable  # a view of the Arrow buffer, not a copy
+        assert not got["body_xyz"].flags.writeable and not got["scan_label"].flags.writeable  # shared via the cache
 
 
 def test_layout_one_frame_per_row_group(shard_root: Path) -> None:
@@ -68,11 +68,20 @@ def test_layout_one_frame_per_row_group(shard_root: Path) -> None:
     for g in range(3):
         frames = f.read_row_group(g, columns=["frame"])["frame"].to_numpy()
         assert (frames == 10 + g).all() and len(frames) == N
+    # schema 3: one flat, non-null float32 column per component (no list levels to decode)
+    names = [f"{c}_{k}" for c, w in (("xyz", 3), ("normal", 3), ("transform", 12)) for k in range(w)]
+    assert f.schema_arrow.names == ["frame", *names, "gt_label"]
+    assert all(f.schema_arrow.field(n).type == pa.float32() and not f.schema_arrow.field(n).nullable for n in names)
     col = f.metadata.row_group(0).column(1)
-    assert col.path_in_schema == "xyz.list.element"
+    assert col.path_in_schema == "xyz_0" and f.metadata.schema.column(1).max_definition_level == 0
     assert "BYTE_STREAM_SPLIT" in str(col.encodings) and col.compression == "ZSTD"
     scan = pq.ParquetFile(shard_root / "train" / "scan-000.parquet").metadata.row_group(0).column(1)
-    assert scan.path_in_schema == "xyz.list.element" and scan.compression == "LZ4"
+    assert scan.path_in_schema == "xyz_0" and scan.compression == "LZ4"
+    # transform_{4r + c} is row r, column c of the 3 x 4 transform
+    t = f.read_row_group(1, columns=["transform_3", "transform_11"])
+    want = fake_frame(11)["body_transform"]
+    np.testing.assert_array_equal(t["transform_3"].to_numpy(), want[:, 0, 3])
+    np.testing.assert_array_equal(t["transform_11"].to_numpy(), want[:, 2, 3])
     kv = f.schema_arrow.metadata
     assert kv[b"freecloth.schema_version"] == SCHEMA_VERSION.encode()
 
@@ -81,11 +90,11 @@ def test_plain_pyarrow_and_duckdb(shard_root: Path) -> None:
     import duckdb
 
     t = pq.read_table(shard_root / "train" / "scan-001.parquet", filters=[("frame", "=", 14)])
-    xyz = np.asarray(t["xyz"].to_pylist(), np.float32)
+    xyz = np.stack([t[f"xyz_{k}"].to_numpy() for k in range(3)], axis=1)
     np.testing.assert_array_equal(xyz, fake_frame(14)["scan_xyz"])
     glob = str(shard_root / "train" / "scan-*.parquet")
     con = duckdb.connect()
-    n, mean_z = con.execute(f"SELECT count(*), avg(xyz[3]) FROM read_parquet('{glob}') WHERE frame = 12").fetchone()
+    n, mean_z = con.execute(f"SELECT count(*), avg(xyz_2) FROM read_parquet('{glob}') WHERE frame = 12").fetchone()
     assert n == S
     assert mean_z == pytest.approx(float(fake_frame(12)["scan_xyz"][:, 2].mean()), abs=1e-5)
     counts = con.execute(f"SELECT count(DISTINCT frame) FROM read_parquet('{glob}')").fetchone()[0]
@@ -123,16 +132,25 @@ def test_truncated_shard_is_named(shard_root: Path, tmp_path: Path) -> None:
         ShardReader(root, "train")
 
 
-def test_old_schema_says_what_to_rerun(shard_root: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("version", ["0", "2"])
+def test_old_schema_says_what_to_rerun(shard_root: Path, tmp_path: Path, version: str) -> None:
+    """Schema 2 (fixed-size-list vectors) and older are refused, not read: one line naming the file and the field."""
     root = tmp_path / "old"
     shutil.copytree(shard_root, root)
     p = root / "train" / "verts-000.parquet"
     t = pq.read_table(p)
+    if version == "2":  # what a schema-2 writer produced: xyz as fixed_size_list<float>[3]
+        xyz = pa.FixedSizeListArray.from_arrays(pa.array(np.stack([t[f"xyz_{k}"] for k in range(3)], 1).ravel()), 3)
+        t = pa.table({"frame": t["frame"], "xyz": xyz}).replace_schema_metadata(t.schema.metadata)
     meta = dict(t.schema.metadata)
-    meta[b"freecloth.schema_version"] = b"0"
+    meta[b"freecloth.schema_version"] = version.encode()
     pq.write_table(t.replace_schema_metadata(meta), p)
-    with pytest.raises(ArtifactError, match=r"verts-000\.parquet: shard schema version 0 .*--force shards"):
+    with pytest.raises(ArtifactError) as e:
         ShardReader(root, "train")
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"{p}: shard schema version {version}")
+    assert "freecloth.schema_version" in msg and msg.endswith("--force shards`")
+    assert ("fixed-size-list" in msg) == (version == "2")
 
 
 def test_missing_split_file(tmp_path: Path) -> None:

@@ -77,7 +77,7 @@ def test_frames_manifest_holds_the_quality_of_every_frame(sim_run: dict) -> None
     for q in stats["quality"].values():
         assert q["finite"] == 1 and q["penetrating"] == 0 and q["stretch_p99"] < 0.2
     sim = stats["sim"]
-    assert sim["cloth_vertices"] > 300 and sim["s_per_drive_frame_per_core"] > 0 and sim["resumed_sequences"] == 0
+    assert sim["cloth_vertices"] > 300 and sim["s_per_frame_per_core"] > 0 and sim["resumed_sequences"] == 0
     assert sim["bounds"]["max_body_crossings"] == 0.05 and sim["worst"]["penetrating"] == 0
     index = read_json(art.file("index.json"))
     assert all("cloth_quality" in r for r in index["frames"])
@@ -134,28 +134,15 @@ def test_contact_growth_finds_the_cloth_lying_on_the_body(sim_run: dict) -> None
         assert not seg.last_layers  # one welded surface
         ious[contact] = min(mask_iou(masks[n], gt[n]) for n in views)
     print(f"welded-scan mask IoU (worse view): contact growth {ious[True]:.4f}, without {ious[False]:.4f}")
-    # measured on this tiny subject: 0.927 with, 0.912 without (a smaller gain than hoped; see the session note)
-    assert ious[True] > 0.9 and ious[True] > ious[False]
+    # measured on this tiny subject: 0.967 with, 0.877 without (on the full sim-skirt rest frame: 0.980 with, 0.653
+    # without, before the rim rule of segment v2)
+    assert ious[True] > 0.9 and ious[True] > ious[False] + 0.05
 
 
 def test_sam_backend_runs_on_a_simulated_subject(sim_run: dict, tmp_path: Path) -> None:
-    import torch
-    from test_sam import _Core, _Decoder, _export, _PaddedEncoder
+    from test_sam import export_tiny_sam
 
-    enc = _export(
-        _PaddedEncoder(_Core()), (torch.zeros(1, 3, 1024, 1024),), tmp_path / "e.onnx", ["x"], ["image_embeddings"], {}
-    )
-    dec_args = (
-        torch.zeros(1, 256, 64, 64),
-        torch.zeros(1, 2, 2),
-        torch.tensor([[1.0, -1.0]]),
-        torch.zeros(1, 1, 256, 256),
-        torch.zeros(1),
-        torch.tensor([1500.0, 2250.0]),
-    )
-    names = ["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"]
-    dyn = {"point_coords": {1: "num_points"}, "point_labels": {1: "num_points"}}
-    dec = _export(_Decoder(), dec_args, tmp_path / "d.onnx", names, ["masks", "iou_predictions", "low_res_masks"], dyn)
+    enc, dec = export_tiny_sam(tmp_path)
     text = (
         sim_run["manifest"]
         .read_text()

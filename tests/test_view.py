@@ -114,8 +114,14 @@ def _table_frame(shards: Path, split: str, table: str, frame_id: int) -> dict[st
     files = sorted((shards / split).glob(f"{table}-*.parquet"))
     for f in files:
         t = pq.read_table(f, filters=[("frame", "=", frame_id)])
-        if t.num_rows:
-            return {c: np.asarray(t[c].to_pylist()) for c in t.column_names}
+        if t.num_rows:  # shard schema 3: vectors as one column per component (xyz_0, xyz_1, xyz_2)
+            cols = {c: t[c].to_numpy() for c in t.column_names}
+            vecs = sorted({c.rpartition("_")[0] for c in cols if c.rpartition("_")[2].isdigit()})
+            out = {c: v for c, v in cols.items() if not c.rpartition("_")[2].isdigit()}
+            for v in vecs:
+                k = sum(c.startswith(v + "_") and c.rpartition("_")[2].isdigit() for c in cols)
+                out[v] = np.stack([cols[f"{v}_{i}"] for i in range(k)], axis=1)
+            return out
     raise AssertionError(f"frame {frame_id} not in {table}")
 
 

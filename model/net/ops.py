@@ -1,5 +1,6 @@
-"""Point-cloud operators: farthest-point sampling, ball query, grouping/gather, barycentric and three-NN
-inverse-distance interpolation, chunked kNN and Chamfer nearest-neighbour matching.
+"""Point-cloud operators: farthest-point sampling, ball query, grouping/gather, three-NN inverse-distance
+interpolation, chunked kNN and Chamfer nearest-neighbour matching (barycentric blends of per-vertex values on the body
+surface: `model.net.surface.bary_interpolate`).
 
 Everything is batched over a leading dimension B, device-agnostic (runs where its inputs live) and uses no compiled
 extension: torch throughout, except two CPU-only index searches that numpy/scipy do far faster (FPS's sequential loop;
@@ -332,16 +333,3 @@ def three_interpolate(features: Tensor, idx: Tensor, weight: Tensor) -> Tensor:
     b = features.shape[0]
     weight = match_batch(weight, b)
     return (gather_points(features, idx) * weight.unsqueeze(-1)).sum(-2)
-
-
-def barycentric_interpolate(features: Tensor, tri: Tensor, bary: Tensor) -> Tensor:
-    """Interpolate per-vertex features at surface points (the paper's codes on body points).
-
-    features: (B, V, C); tri: (P, 3) or (T, P, 3) int64 vertex indices of each point's triangle; bary: the matching
-    (P, 3) or (T, P, 3) barycentric weights. Returns (B, P, C) = Σ_j bary[..., j] · features[tri[..., j]].
-    """
-    tri = tri.unsqueeze(0) if tri.dim() == 2 else tri
-    bary = bary.unsqueeze(0) if bary.dim() == 2 else bary
-    b = features.shape[0]
-    weight = match_batch(bary, b).to(features.dtype)
-    return (gather_points(features, tri) * weight.unsqueeze(-1)).sum(-2)

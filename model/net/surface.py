@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
+import scipy.sparse
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -20,12 +22,19 @@ def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
     → (B, Q, C) = Σ_k bary[:, k] · values[:, corners[:, k]] (may be a non-contiguous view). Differentiable w.r.t.
     values.
 
-    On CPU it is one sparse (Q, V) x (V, B·C) product, because three gathers along dim 1 of a (B, V, C) tensor are
-    slow there (benchmarks/loader.py and benchmarks/train_step.py time what uses it); elsewhere, and for reduced
-    precision, the gathers."""
+    On CPU it is one sparse (Q, V) x (V, B·C) product on the vertex-major values (free for a (B, V, C) view of
+    (V, B, C) storage, as `model.train.data.skin_vertices` gives; else one transpose copy), because three gathers
+    along dim 1 of a (B, V, C) tensor are slow there: scipy's CSR product when no gradient is asked for (faster than
+    torch's on one core; benchmarks/loader.py times what uses it), torch's sparse CSR one when it is. Elsewhere, and
+    for reduced precision, the gathers."""
     b, v, c = values.shape
     if values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
         q = corners.shape[0]
+        dense = values.transpose(0, 1).reshape(v, b * c)
+        if not (torch.is_grad_enabled() and values.requires_grad):
+            w = bary.detach().reshape(-1).to(values.dtype).numpy()
+            blend = scipy.sparse.csr_matrix((w, corners.reshape(-1).numpy(), np.arange(0, 3 * q + 1, 3)), shape=(q, v))
+            return torch.from_numpy(blend @ dense.numpy()).view(q, b, c).transpose(0, 1)
         with warnings.catch_warnings():  # torch flags its CSR layout "beta"; CSR @ dense (+ its backward) is exact
             warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta", UserWarning)
             blend = torch.sparse_csr_tensor(
@@ -35,7 +44,7 @@ def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
                 (q, v),
                 check_invariants=False,
             )
-        return (blend @ values.transpose(0, 1).reshape(v, b * c)).view(q, b, c).transpose(0, 1)
+        return (blend @ dense).view(q, b, c).transpose(0, 1)
     out = values.index_select(1, corners[:, 0]) * bary[:, 0:1].to(values.dtype)
     for k in (1, 2):
         out = out + values.index_select(1, corners[:, k]) * bary[:, k : k + 1].to(values.dtype)
@@ -53,8 +62,17 @@ def point_transforms(
     """
     b, v = verts_transform.shape[:2]
     posed = bary_interpolate(verts_xyz, corners, bary)
-    rot = bary_interpolate(verts_transform[..., :3, :3].reshape(b, v, 9), corners, bary).reshape(b, -1, 3, 3)
-    trans = posed - torch.einsum("bqij,qj->bqi", rot, canonical.to(rot.dtype))
+    rows = verts_transform[..., :3, :].reshape(b, v, 12)
+    if rows.transpose(0, 1).is_contiguous():  # vertex-major (`skin_vertices`): blend all 12 (no copy), slice R
+        rot = bary_interpolate(rows, corners, bary).view(b, -1, 3, 4)[..., :3]
+    else:  # batch-major: the blend transposes its input anyway, so only the 9 rotation channels
+        rot = bary_interpolate(verts_transform[..., :3, :3].reshape(b, v, 9), corners, bary).view(b, -1, 3, 3)
+    # t = posed - R p_c as three multiply-adds over R's columns: they keep the blend's (Q, B) memory order, where an
+    # einsum on the strided view costs about twice as much
+    pc = canonical.to(rot.dtype)
+    rp = rot[..., 0] * pc[:, 0:1]
+    rp = rp.addcmul(rot[..., 1], pc[:, 1:2]).addcmul(rot[..., 2], pc[:, 2:3])
+    trans = posed - rp
     return posed, rot, trans
 
 

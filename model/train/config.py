@@ -126,8 +126,8 @@ class TrainConfig(_Strict):
     amp: bool = False  # mixed precision for the networks, CUDA only (geometry and losses stay float32)
     amp_dtype: Literal["float16", "bfloat16"] = "float16"
     num_workers: int = Field(0, ge=0)
-    # decoded frames kept per loader process (LRU): epochs after the first skip the Parquet decode (50x faster reads
-    # in benchmarks/loader.py); it changes no result, only speed
+    # decoded frames kept per loader process (LRU): epochs after the first skip the Parquet decode and its checks
+    # (benchmarks/loader.py prints the loader with and without it); it changes no result, only speed
     data_cache_mb: float = Field(4096, ge=0)
     checkpoint_every: int = Field(1000, ge=0)  # steps; 0 = only at the end
     log_every: int = Field(10, ge=1)  # steps between metrics.jsonl rows

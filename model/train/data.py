@@ -1,8 +1,8 @@
 """Training data from the ``shards`` artifact: random access by frame and an iterable mode, both memory-mapped.
 
-Each item is a dict of numpy arrays that are zero-copy views of Arrow buffers (read-only); ``collate`` stacks a batch
-into torch tensors, which is the only copy made. File handles are opened lazily per process, so the datasets are safe
-to pickle into DataLoader workers (``num_workers > 0``).
+Each item is a dict of read-only numpy arrays: vectors (R, width) assembled in one copy from the shard's flat component
+columns, labels zero-copy views of Arrow buffers; ``collate`` stacks a batch into torch tensors. File handles are
+opened lazily per process, so the datasets are safe to pickle into DataLoader workers (``num_workers > 0``).
 """
 
 from __future__ import annotations
@@ -201,13 +201,24 @@ class FrameStream(IterableDataset):
             yield self.reader.read(int(i))
 
 
+def _batch_tensor(first: np.ndarray, n: int) -> torch.Tensor:
+    """An empty (n, *first.shape) tensor of first's dtype; in a DataLoader worker in shared memory, so that handing
+    the batch to the main process copies nothing (what torch's default_collate does)."""
+    elem = torch.from_numpy(np.empty(0, first.dtype))
+    if get_worker_info() is None:
+        return elem.new_empty((n, *first.shape))
+    storage = elem._typed_storage()._new_shared(n * first.size, device=elem.device)
+    return elem.new(storage).resize_(n, *first.shape)
+
+
 def collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
-    """Stack a batch: arrays -> (B, ...) tensors (float32 / int64 / uint8 kept), ints -> (B,) int64."""
+    """Stack a batch: arrays -> (B, ...) tensors (float32 / int64 / uint8 kept), ints -> (B,) int64; one copy."""
     out: dict[str, torch.Tensor] = {}
     for k in items[0]:
         v = items[0][k]
         if isinstance(v, np.ndarray):
-            out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+            out[k] = _batch_tensor(v, len(items))
+            np.stack([it[k] for it in items], out=out[k].numpy())
         else:
             out[k] = torch.tensor([it[k] for it in items])
     return out
@@ -243,12 +254,15 @@ def skin_vertices(
 
     bones: (B, J, 3, 4); weights: (V, J) dense (`dense_skin_weights`: one matmul, cheaper on CPU than gathering
     (B, V, K, 3, 4) bone transforms); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4),
-    T_i = sum_j w_ij bones_j, x_i = T_i [c_i, 1].
+    T_i = sum_j w_ij bones_j, x_i = T_i [c_i, 1]. Both are views of vertex-major (V, B, ...) storage: one
+    (V, J) @ (J, B * 12) product (wider than B products of 12 columns, so faster), and the layout the blends of
+    `model.net.surface.point_transforms` read without a transpose copy; `.contiguous()` gives batch-major.
     """
     b, j = bones.shape[:2]
-    t = (weights @ bones.reshape(b, j, 12)).reshape(b, -1, 3, 4)
-    xyz = (t[..., :3] @ canonical[None, :, :, None]).squeeze(-1) + t[..., 3]
-    return xyz, t
+    t = (weights @ bones.reshape(b, j, 12).transpose(0, 1).reshape(j, b * 12)).view(-1, b, 3, 4)
+    c = canonical[:, None].to(t.dtype)  # (V, 1, 3); R c + t as multiply-adds over R's columns (cheaper than einsum)
+    xyz = t[..., 3].addcmul(t[..., 0], c[..., 0:1]).addcmul(t[..., 1], c[..., 1:2]).addcmul(t[..., 2], c[..., 2:3])
+    return xyz.transpose(0, 1), t.transpose(0, 1)
 
 
 def load_subject_constants(root: Path | str) -> dict[str, np.ndarray]:

@@ -20,7 +20,9 @@ import functools
 import importlib
 import os
 import platform
+import re
 import shutil
+import socket
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -181,11 +183,20 @@ class Cache:
         return hits[0]
 
     def stale_tmp(self) -> list[Path]:
-        """Temp directories left by dead processes (kill -9, power loss): their name carries no live pid."""
+        """Temp directories left by dead processes (kill -9, power loss). A name from this host carries a pid that is
+        checked; one from another host (a cluster's shared cache) is stale only when untouched for
+        `FOREIGN_TMP_STALE_S`, since its pid cannot be checked from here. Old names without a host are checked as
+        local."""
         out = []
         for p in sorted((self.root / "tmp").iterdir()):
-            pid = p.name.split("-")[-2] if p.name.count("-") >= 2 else ""
-            if pid.isdigit() and _alive(int(pid)):
+            host, pid = parse_tmp_name(p.name)
+            if host not in (None, HOST):
+                try:
+                    if time.time() - p.stat().st_mtime < FOREIGN_TMP_STALE_S:
+                        continue
+                except FileNotFoundError:
+                    continue
+            elif pid is not None and _alive(pid):
                 continue
             out.append(p)
         return out
@@ -198,7 +209,7 @@ class Cache:
         return len(stale)
 
     def new_tmp(self, stage: str) -> Path:
-        p = self.root / "tmp" / f"{stage}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        p = self.root / "tmp" / tmp_name(stage)
         p.mkdir(parents=True)
         return p
 
@@ -208,6 +219,27 @@ def _ref_key(p: Path) -> str:
     if not isinstance(ref, dict) or not isinstance(ref.get("key"), str):
         raise ArtifactError(f"{p}: key: missing or not a string (delete the file; the next run rewrites it)")
     return ref["key"]
+
+
+# Temp names carry the host and the pid of the process that writes them: on a cluster's shared cache a pid alone
+# says nothing (another node's pid 1234 is not ours), so only this host's pids are checked for liveness.
+HOST = re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "host"
+FOREIGN_TMP_STALE_S = 24 * 3600.0
+
+
+def tmp_name(prefix: str) -> str:
+    """'<prefix>-@<host>-<pid>-<8 hex>' (the prefix may hold '-'; the '@' marks the host)."""
+    return f"{prefix}-@{HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def parse_tmp_name(name: str) -> tuple[str | None, int | None]:
+    """(host, pid) of a `tmp_name`; host None for the pre-host form '<prefix>-<pid>-<hex>', pid None when the name
+    carries none."""
+    parts = name.split("-")
+    if len(parts) < 3 or not parts[-2].isdigit():
+        return None, None
+    host = parts[-3][1:] if parts[-3].startswith("@") else None
+    return host, int(parts[-2])
 
 
 def _alive(pid: int) -> bool:
@@ -420,7 +452,7 @@ def _run_one(
             final = cache.path(name, key)
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists():  # forced re-run: swap the new directory in, then drop the old one
-                trash = cache.root / "tmp" / f"old-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+                trash = cache.root / "tmp" / tmp_name(f"old-{name}")
                 os.rename(final, trash)
                 os.rename(tmp, final)
                 shutil.rmtree(trash, ignore_errors=True)

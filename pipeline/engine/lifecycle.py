@@ -17,13 +17,12 @@ import contextlib
 import json
 import os
 import shutil
-import uuid
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline
+from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline, tmp_name
 from pipeline.engine.io import fsync_dir, read_json
 from pipeline.errors import FreeclothError
 
@@ -322,7 +321,7 @@ def remove_artifact(cache: Cache, entry: Entry) -> bool:
             return False
         if not entry.path.exists():
             return True
-        trash = cache.root / "tmp" / f"gc-{entry.stage}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        trash = cache.root / "tmp" / tmp_name(f"gc-{entry.stage}")
         os.rename(entry.path, trash)
         fsync_dir(entry.path.parent)
     shutil.rmtree(trash, ignore_errors=True)

@@ -11,7 +11,10 @@ near-body top at ~5-10 mm, a loose garment farther out (but it touches the body 
   grows from the seeds over the pixels beyond `grow_distance`, then over the cloth pixels (beyond `skin_distance`)
   connected to them that lie below the seeds' top (`contact`: cloth draped on the hips or buttocks touches the body
   as closely as a near-body top does; a loose garment hangs from its top edge, where it leaves the body), and is
-  closed and hole-filled with OpenCV morphology.
+  closed and hole-filled with OpenCV morphology. Before the contact growth the garment's rim, where the weld
+  blurs its step over the near-body layer into a ramp, is placed at half the step height (`half_step`); after the
+  hole filling, the holes without an occlusion edge (spots where the garment rests on the body closer than skin
+  distance, not a hand in front of it) stay in the mask (`continuous_holes`).
 
 Seed and growth thresholds rise above a detected near-body layer (`GeometricSegmenter.thresholds`). Never reads
 ground-truth labels.
@@ -57,6 +60,10 @@ class GeometricParams(BaseModel):
     contact: bool = Field(True, description="one surface: add the cloth touching the body below the far parts' top")
     contact_margin: float = Field(0.01, ge=0.0, le=0.2, description="above the top of the seeds, m (contact growth)")
     contact_quantile: float = Field(0.995, gt=0.5, le=1.0, description="the seeds' top: this quantile of their z")
+    step_edge: bool = Field(True, description="one surface: place the garment's welded rim at half the step height")
+    step_window: float = Field(0.01, gt=0.0, le=0.2, description="width of the welded rim's step (m): a Poisson cell")
+    contact_holes: bool = Field(True, description="one surface: fill mask holes without an occlusion edge")
+    hole_step: float = Field(0.01, gt=0.0, le=0.5, description="depth jump of an occlusion edge (m)")
 
     @model_serializer(mode="wrap")
     def _omit_new_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
@@ -69,7 +76,18 @@ class GeometricParams(BaseModel):
         return data
 
 
-_ADDED_GEOMETRIC = ("welded_skin_frac", "contact", "contact_margin", "contact_quantile")
+LAYER_BAND = 0.0015  # m: the scan-to-body distances of a near-body layer lie within this of its mode
+
+_ADDED_GEOMETRIC = (
+    "welded_skin_frac",
+    "contact",
+    "contact_margin",
+    "contact_quantile",
+    "step_edge",
+    "step_window",
+    "contact_holes",
+    "hole_step",
+)
 
 
 @dataclass(frozen=True)
@@ -123,6 +141,52 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     ff = np.zeros((h + 4, w + 4), dtype=np.uint8)
     cv2.floodFill(flood, ff, (0, 0), 1)
     return mask | (flood[1:-1, 1:-1] == 0)
+
+
+def half_step(region: np.ndarray, hit: np.ndarray, d: np.ndarray, base: float, window: int) -> np.ndarray:
+    """Place a welded garment's rim at half the height of its step over the layer under it.
+
+    Where a loose garment ends on a near-body layer (or skin) at distance `base` from the body, screened Poisson turns
+    the step between the two into a ramp about one cell wide, and growing over every pixel beyond the growth bound
+    keeps most of that ramp (the weld's fillet, half of it near-body cloth). As a blurred step edge is located, the
+    edge is put at half the step: region pixels within `window` pixels of the layer (hit pixels outside the region
+    within LAYER_BAND of `base`) are dropped where their distance lies below the midpoint between `base` and the
+    largest distance of the region within `window`. region, hit: (H, W) bool; d: (H, W) float32 scan-to-body
+    distance (m). Returns (H, W) bool, a subset of `region`.
+    """
+    if window < 1 or not region.any():
+        return region
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * window + 1, 2 * window + 1))
+    layer = hit & ~region & (np.abs(d - base) <= LAYER_BAND)
+    near = cv2.dilate(layer.astype(np.uint8), k).astype(bool) & region
+    if not near.any():
+        return region
+    top = cv2.dilate(np.where(region, np.minimum(d, 1.0), 0.0).astype(np.float32), k)
+    return region & ~(near & (d < 0.5 * (base + top)))
+
+
+def continuous_holes(holes: np.ndarray, region: np.ndarray, depth: np.ndarray, step: float) -> np.ndarray:
+    """The holes of a mask that are the same surface as the mask around them: no depth step along their border.
+
+    A garment resting on the body leaves spots closer to it than skin_distance inside the mask; a hand or an arm in
+    front of the garment is a hole too, but bounded by an occlusion edge. holes, region: (H, W) bool; depth: (H, W)
+    float32 (+inf empty); step: the depth jump (m) between 4-neighbours that makes an occlusion edge. A hole component
+    is kept when fewer than half of its border pixels (hole pixels with a region 4-neighbour) sit on such a jump.
+    Returns (H, W) bool, a subset of `holes`.
+    """
+    if not holes.any():
+        return holes
+    dz = np.where(np.isfinite(depth), depth, 1e3).astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    jump = (cv2.dilate(dz, k) - cv2.erode(dz, k)) > step
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    border = holes & cv2.dilate(region.astype(np.uint8), cross).astype(bool)
+    n, cc = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
+    n_border = np.bincount(cc[border], minlength=n)
+    n_jump = np.bincount(cc[border & jump], minlength=n)
+    keep = (n_border > 0) & (n_jump < 0.5 * n_border)
+    keep[0] = False
+    return keep[cc]
 
 
 def surface_components(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -205,9 +269,9 @@ class GeometricSegmenter:
         self, distances: Mapping[str, np.ndarray], views: Mapping[str, Mapping[str, Any]]
     ) -> tuple[float, float, float]:
         """(seed, grow, near_layer) distances in metres. A near-body garment is a surface at a nearly constant
-        offset from the skin: when at least `layer_share` of the cloth pixels closer than 5 cm lie within 1.5 mm of
-        the histogram's mode m, seeds start at max(seed_distance, m + layer_margin) and the growth bound is
-        max(grow_distance, m + 2 mm); near_layer is m (NaN when no layer is found)."""
+        offset from the skin: when at least `layer_share` of the cloth pixels closer than 5 cm lie within 1.5 mm
+        (LAYER_BAND) of the histogram's mode m, seeds start at max(seed_distance, m + layer_margin) and the growth
+        bound is max(grow_distance, m + 2 mm); near_layer is m (NaN when no layer is found)."""
         p = self.params
         if not p.adaptive:
             return p.seed_distance, p.grow_distance, float("nan")
@@ -218,7 +282,7 @@ class GeometricSegmenter:
             return p.seed_distance, p.grow_distance, float("nan")
         hist, edges = np.histogram(vals, bins=np.arange(p.skin_distance, 0.05 + 5e-4, 5e-4))
         m = float(0.5 * (edges[np.argmax(hist)] + edges[np.argmax(hist) + 1]))
-        share = float(np.mean(np.abs(vals - m) <= 0.0015))
+        share = float(np.mean(np.abs(vals - m) <= LAYER_BAND))
         if share < p.layer_share:
             return p.seed_distance, p.grow_distance, float("nan")
         return max(p.seed_distance, m + p.layer_margin), max(p.grow_distance, m + 0.002), m
@@ -261,8 +325,9 @@ class GeometricSegmenter:
         out: dict[str, ViewEvidence] = {}
         for name, e in ev.items():
             pixel_size = float(views[name]["camera"].pixel_size)
-            z = np.asarray(views[name]["point"], dtype=np.float32)[..., 2]
-            region = self._view_mask(e, loose_surface, grow_d, pixel_size, z, z_top)
+            point = np.asarray(views[name]["point"], dtype=np.float32)
+            depth = np.where(e["hit"], point[..., 1], np.inf)  # the cameras look along y: depth up to sign and offset
+            region = self._view_mask(e, loose_surface, grow_d, pixel_size, point[..., 2], z_top, layer, depth)
             out[name] = ViewEvidence(e["distance"], e["hit"], e["skin"], e["cloth"], e["seeds"], e["surface"], region)
         return out
 
@@ -326,10 +391,14 @@ class GeometricSegmenter:
         pixel_size: float,
         z: np.ndarray,
         z_top: float,
+        layer: float,
+        depth: np.ndarray,
     ) -> np.ndarray:
         """One view's loose mask: the loose layers (with their near-body part within `surface_band` of their far
-        part), else the pixels beyond `grow_d` connected to the seeds, grown over the cloth touching the body below
-        `z_top` (contact), closed and hole-filled. z: (H, W) world height of each pixel's scan point."""
+        part), else the pixels beyond `grow_d` connected to the seeds, their welded rim placed at half its step
+        (`half_step`, above the near-body `layer`, NaN: above skin), grown over the cloth touching the body below
+        `z_top` (contact), closed and hole-filled, keeping the holes without an occlusion edge (`continuous_holes`).
+        z, depth: (H, W) world height and depth along the view ray of each pixel's scan point (+inf empty)."""
         p = self.params
         hit, seeds, cloth, d = e["hit"], e["seeds"], e["cloth"], e["distance"]
         h, w = hit.shape
@@ -347,11 +416,17 @@ class GeometricSegmenter:
             region &= on_loose  # never across an occluder (an arm in front of the skirt)
         else:
             region = _components_touching(cloth & (d >= grow_d), seeds)
+            if p.step_edge:
+                base = layer if np.isfinite(layer) else 0.0
+                region = half_step(region, hit, d, base, round(p.step_window / pixel_size))
             if np.isfinite(z_top):  # the cloth lying on the body (hips, buttocks) is connected to the far parts
                 region = _components_touching(cloth & (z <= z_top), region) | region
             if k is not None:
                 region = cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
-            region = _fill_holes(region) & cloth
+            filled = _fill_holes(region) & hit
+            region = filled & cloth
+            if p.contact_holes:
+                region |= continuous_holes(filled & ~region, region, depth, p.hole_step)
         return _drop_small(region, int(np.ceil(p.min_seed_frac * h * w)))
 
     def segment(

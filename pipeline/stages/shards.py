@@ -13,9 +13,11 @@ Layout of the artifact (per split ``train``/``test``)::
     <split>/verts-<k>.parquet        one row per body vertex per frame: frame, xyz, transform (3x4)
     <split>/scan-<k>.parquet         one row per GT scan point per frame: frame, xyz, normal, label
 
-Row group ``g`` of ``body-<k>``, ``verts-<k>`` and ``scan-<k>`` hold the same frame. Float leaves are zstd (scan: lz4)
-with byte-stream split (set on the leaf path, e.g. ``xyz.list.element``: the bare column name is silently ignored). Any
-Parquet reader (pyarrow, DuckDB, Polars) reads them with no freecloth code.
+Each vector is stored as flat non-null float32 columns, one per component (``xyz_0, xyz_1, xyz_2``; ``transform_0``
+… ``transform_11``, row-major 3 x 4: shard schema 3, ``shards_format``), which pyarrow decodes faster than the
+fixed-size lists of schema 2 (benchmarks/loader.py). Row group ``g`` of ``body-<k>``, ``verts-<k>`` and ``scan-<k>``
+hold the same frame. Float columns are lz4 (body: zstd) with byte-stream split. Any Parquet reader (pyarrow, DuckDB,
+Polars) reads them with no freecloth code.
 
 Integrity: page checksums and per-row-group column CRCs, verified on every read (``shards_format``).
 """
@@ -38,17 +40,21 @@ from pipeline.stages.shards_format import (
     CONTENT_CRC,
     SCHEMA_VERSION,
     TABLES,
+    WIDTHS,
+    column_values,
     content_crc32,
     crc_column,
+    leaf_arrays,
+    leaf_names,
     table_schema,
     values_crc32,
-    values_of,
 )
 
 # Scan floats barely compress (0.86 vs 0.96 MB/frame with zstd) but zstd costs ~1.6x the decode time of lz4 on
-# them; body and vertex transforms compress 3x, so they keep zstd.
-CODECS = {"body": "zstd", "verts": "zstd", "scan": "lz4"}
-FLOAT_COLUMNS = {"body": ("xyz", "normal", "transform"), "verts": ("xyz", "transform"), "scan": ("xyz", "normal")}
+# them. The vertex table, read every step on the ReSynth path, is ~10 % larger with lz4 (byte-stream split) than with
+# zstd and decodes faster (benchmarks/loader.py: "shard read" of the ReSynth path); the body table, which training
+# does not read, keeps zstd.
+CODECS = {"body": "zstd", "verts": "lz4", "scan": "lz4"}
 
 
 def _fsl(a: np.ndarray, width: int) -> pa.FixedSizeListArray:
@@ -57,38 +63,35 @@ def _fsl(a: np.ndarray, width: int) -> pa.FixedSizeListArray:
     return pa.FixedSizeListArray.from_arrays(flat, width)
 
 
-def frame_tables(frame: int, arrays: Mapping[str, np.ndarray], subject: str) -> dict[str, pa.Table]:
-    """One frame's point tables.
+def frame_values(arrays: Mapping[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+    """One frame's point tables as stored and checksummed: table -> column -> `column_values` (vectors (R, width)
+    float32, transforms as their top 3 x 4 rows, labels (R,) uint8).
 
     arrays: body_xyz (N,3), body_normal (N,3), body_transform (N,4,4), body_gt_label (N,), verts_xyz (V,3),
     verts_transform (V,4,4), scan_xyz (S,3), scan_normal (S,3), scan_label (S,).
     """
-    n, v, s = len(arrays["body_xyz"]), len(arrays["verts_xyz"]), len(arrays["scan_xyz"])
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for t in TABLES:
+        out[t] = {}
+        for c in CHECKED_COLUMNS[t]:
+            v = np.asarray(arrays[f"{t}_{c}"])
+            out[t][c] = column_values(c, v[:, :3, :] if c == "transform" else v)
+    return out
 
-    def fr(k: int) -> pa.Array:
-        return pa.array(np.full(k, frame, np.int32))
 
-    cols = {
-        "body": [
-            fr(n),
-            _fsl(arrays["body_xyz"], 3),
-            _fsl(arrays["body_normal"], 3),
-            _fsl(arrays["body_transform"][:, :3, :].reshape(n, 12), 12),
-            pa.array(np.asarray(arrays["body_gt_label"], np.uint8)),
-        ],
-        "verts": [fr(v), _fsl(arrays["verts_xyz"], 3), _fsl(arrays["verts_transform"][:, :3, :].reshape(v, 12), 12)],
-        "scan": [
-            fr(s),
-            _fsl(arrays["scan_xyz"], 3),
-            _fsl(arrays["scan_normal"], 3),
-            pa.array(np.asarray(arrays["scan_label"], np.uint8)),
-        ],
-    }
-    return {t: pa.Table.from_arrays(c, schema=table_schema(t, subject)) for t, c in cols.items()}
+def frame_tables(frame: int, values: Mapping[str, Mapping[str, np.ndarray]], subject: str) -> dict[str, pa.Table]:
+    """`frame_values` output -> one Arrow table per point table: frame, then every column's leaves (schema 3)."""
+    tables = {}
+    for t, cols in values.items():
+        n = len(next(iter(cols.values())))
+        arrs = [pa.array(np.full(n, frame, np.int32))]
+        arrs += [a for c in CHECKED_COLUMNS[t] for a in leaf_arrays(c, cols[c])]
+        tables[t] = pa.Table.from_arrays(arrs, schema=table_schema(t, subject))
+    return tables
 
 
 def writer(path: Path, table: str, subject: str) -> pq.ParquetWriter:
-    leaves = [f"{c}.list.element" for c in FLOAT_COLUMNS[table]]
+    leaves = [leaf for c in CHECKED_COLUMNS[table] if c in WIDTHS for leaf in leaf_names(c)]
     return pq.ParquetWriter(
         path,
         table_schema(table, subject),
@@ -142,12 +145,13 @@ def _write_shard(
     try:
         for g, rec in enumerate(frames):
             arrays = load_frame_arrays(rec)
-            for t, tab in frame_tables(rec["id"], arrays, subject).items():
+            values = frame_values(arrays)
+            for t, tab in frame_tables(rec["id"], values, subject).items():
                 with _naming(paths[t]):
                     writers[t].write_table(tab, row_group_size=len(tab))
                 rows[t] += len(tab)
                 for c in CHECKED_COLUMNS[t]:
-                    index[crc_column(t, c)].append(values_crc32(values_of(tab[c])))
+                    index[crc_column(t, c)].append(values_crc32(values[t][c]))
             index["frame"].append(rec["id"])
             index["sequence"].append(rec["sequence"])
             index["pose"].append(np.asarray(arrays["pose"], np.float32))

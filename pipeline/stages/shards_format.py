@@ -1,11 +1,18 @@
 """The on-disk format of the ``shards`` artifact (layout: ``pipeline.stages.shards``): table schemas, checksums and
 verified reading. Pure pyarrow + numpy; the writer is ``pipeline.stages.shards``, the reader ``model.train.data``.
 
-Integrity (schema 2): every page carries a CRC-32 (Parquet page checksums), verified on read; they miss corruption
-of the footer or page headers that changes what is decoded (a flipped type, offset or name), so each row group's
-columns are also checked against the CRC-32 of their values recorded in ``frames.parquet``, whose own columns are
-covered by ``freecloth.content_crc32`` in its key-value metadata. A corrupt file is an ``ArtifactError`` naming the
-file (and row group and column), never a silent wrong read.
+Columns (schema 3): every per-point vector is stored as flat, non-null float32 columns, one per component
+(``xyz`` -> ``xyz_0, xyz_1, xyz_2``; ``transform`` (3 x 4, row-major) -> ``transform_0 … transform_11``), because
+pyarrow decodes a flat non-null column faster than a ``fixed_size_list`` one (no repetition or definition levels;
+benchmarks/loader.py's profile prints the "shard read" CPU ms per frame). Readers see the vectors again as (R, width)
+arrays (`read_row_group`). Schema 2 (fixed-size lists) and older are refused with a one-line error naming the file
+and the field and saying what to re-run (the stage version moved with the schema, so a re-run rebuilds the shards).
+
+Integrity: every page carries a CRC-32 (Parquet page checksums), verified on read; they miss corruption of the
+footer or page headers that changes what is decoded (a flipped type, offset or name), so each row group's vectors
+are also checked against the CRC-32 of their (R, width) C-order values recorded in ``frames.parquet``, whose own
+columns are covered by ``freecloth.content_crc32`` in its key-value metadata. A corrupt file is an ``ArtifactError``
+naming the file (and row group and column), never a silent wrong read.
 """
 
 from __future__ import annotations
@@ -20,14 +27,16 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import ArtifactError
 
-SCHEMA_VERSION = "2"  # 2: page checksums + per-row-group column CRCs in frames.parquet
+SCHEMA_VERSION = "3"  # 2: page checksums + per-row-group column CRCs in frames.parquet; 3: flat component columns
 TABLES = ("body", "verts", "scan")
-# The columns a reader may ask for; each has a CRC-32 per frame in frames.parquet.
+# The (logical) columns a reader may ask for; each has a CRC-32 per frame in frames.parquet.
 CHECKED_COLUMNS = {
     "body": ("xyz", "normal", "transform", "gt_label"),
     "verts": ("xyz", "transform"),
     "scan": ("xyz", "normal", "label"),
 }
+# Float vector columns and their number of components, each stored as its own float32 column (`leaf_names`).
+WIDTHS = {"xyz": 3, "normal": 3, "transform": 12}
 CONTENT_CRC = "freecloth.content_crc32"
 # What a pyarrow read of a damaged file may raise (ArrowException covers ArrowInvalid/IOError/MemoryError/...).
 READ_ERRORS = (pa.ArrowException, OSError, ValueError, KeyError, IndexError, TypeError, MemoryError)
@@ -67,21 +76,37 @@ def content_crc32(table: pa.Table) -> int:
     return crc
 
 
+def leaf_names(column: str) -> list[str]:
+    """The stored columns of a logical column: ``xyz`` -> ``xyz_0, xyz_1, xyz_2``; a label column is itself."""
+    return [f"{column}_{k}" for k in range(WIDTHS[column])] if column in WIDTHS else [column]
+
+
+def leaf_type(column: str) -> pa.DataType:
+    return pa.float32() if column in WIDTHS else pa.uint8()
+
+
 def table_schema(table: str, subject: str) -> pa.Schema:
-    f32 = pa.float32()
-    fields = {
-        "body": [
-            ("frame", pa.int32()),
-            ("xyz", pa.list_(f32, 3)),
-            ("normal", pa.list_(f32, 3)),
-            ("transform", pa.list_(f32, 12)),
-            ("gt_label", pa.uint8()),
-        ],
-        "verts": [("frame", pa.int32()), ("xyz", pa.list_(f32, 3)), ("transform", pa.list_(f32, 12))],
-        "scan": [("frame", pa.int32()), ("xyz", pa.list_(f32, 3)), ("normal", pa.list_(f32, 3)), ("label", pa.uint8())],
-    }[table]
+    """frame (int32), then each column of CHECKED_COLUMNS[table] as its leaves; all non-null (no definition levels
+    to decode)."""
+    fields = [pa.field("frame", pa.int32(), nullable=False)]
+    for c in CHECKED_COLUMNS[table]:
+        fields += [pa.field(leaf, leaf_type(c), nullable=False) for leaf in leaf_names(c)]
     meta = {"freecloth.schema_version": SCHEMA_VERSION, "freecloth.table": table, "freecloth.subject": subject}
     return pa.schema(fields, metadata=meta)
+
+
+def column_values(column: str, values: np.ndarray) -> np.ndarray:
+    """A logical column's values as stored and checksummed: vectors (R, width) float32 C order, labels (R,) uint8."""
+    if column in WIDTHS:
+        return np.ascontiguousarray(np.asarray(values, np.float32).reshape(len(values), WIDTHS[column]))
+    return np.ascontiguousarray(values, np.uint8)
+
+
+def leaf_arrays(column: str, values: np.ndarray) -> list[pa.Array]:
+    """`column_values` output -> one Arrow array per leaf (a contiguous copy of each component)."""
+    if values.ndim == 1:
+        return [pa.array(values)]
+    return [pa.array(np.ascontiguousarray(values[:, k])) for k in range(values.shape[1])]
 
 
 # ---------------------------------------------------------------------------------------------------------- reading
@@ -98,9 +123,10 @@ def check_schema(path: Path, expected_table: str | None = None) -> pq.FileMetaDa
     kv = {k.decode(errors="replace"): v.decode(errors="replace") for k, v in (meta.metadata or {}).items()}
     version = kv.get("freecloth.schema_version")
     if version != SCHEMA_VERSION:
+        was = " (fixed-size-list vectors)" if version == "2" else ""
         raise ArtifactError(
-            f"{path}: shard schema version {version} != {SCHEMA_VERSION}: re-run `freecloth preprocess subject "
-            f"{kv.get('freecloth.subject', 'ID')} --force shards`"
+            f"{path}: shard schema version {version}{was} != {SCHEMA_VERSION} (field freecloth.schema_version): "
+            f"re-run `freecloth preprocess subject {kv.get('freecloth.subject', 'ID')} --force shards`"
         )
     if expected_table and kv.get("freecloth.table") != expected_table:
         raise ArtifactError(f"{path}: holds table '{kv.get('freecloth.table')}', expected '{expected_table}'")
@@ -155,26 +181,37 @@ def open_shard(path: Path, table: str) -> pq.ParquetFile:
 def read_row_group(
     pf: pq.ParquetFile, path: Path, group: int, table: str, columns: Sequence[str], crcs: Mapping[str, int]
 ) -> dict[str, np.ndarray]:
-    """Row group `group` of a shard opened with `open_shard`: column -> flat values (zero-copy, read-only).
+    """Row group `group` of a shard opened with `open_shard`: column -> values, vectors (R, width) float32 (one copy
+    from the Arrow buffers, assembled from the leaves), labels (R,) (zero-copy); all read-only.
 
-    Each column must have its written type and the CRC-32 `crcs[column]` recorded in frames.parquet; anything else
-    (a failed page checksum, a damaged footer, a frame of the wrong row group) is an ArtifactError naming the file,
-    row group and column.
+    Each leaf must have its written type and each column the CRC-32 `crcs[column]` recorded in frames.parquet;
+    anything else (a failed page checksum, a damaged footer, a frame of the wrong row group) is an ArtifactError
+    naming the file, row group and column.
     """
-    expected = table_schema(table, "")
-    try:
-        tab = pf.read_row_group(group, columns=list(columns))
+    leaves = {c: leaf_names(c) for c in columns}
+    try:  # one thread: the loader's parallelism is its worker processes
+        tab = pf.read_row_group(group, columns=[x for c in columns for x in leaves[c]], use_threads=False)
     except READ_ERRORS as e:
         raise ArtifactError(f"{path}: unreadable row group {group} ({_one_line(e)})") from None
     out = {}
     for c in columns:
-        if c not in tab.column_names or not tab.schema.field(c).type.equals(expected.field(c).type):
-            got = tab.schema.field(c).type if c in tab.column_names else "missing"
-            raise ArtifactError(f"{path}: row group {group}: column '{c}': {got}, expected {expected.field(c).type}")
+        want = leaf_type(c)
+        for leaf in leaves[c]:
+            if leaf not in tab.column_names or not tab.schema.field(leaf).type.equals(want):
+                got = tab.schema.field(leaf).type if leaf in tab.column_names else "missing"
+                raise ArtifactError(f"{path}: row group {group}: column '{leaf}': {got}, expected {want}")
         try:
-            out[c] = values_of(tab[c])
+            parts = [values_of(tab[leaf]) for leaf in leaves[c]]
         except READ_ERRORS as e:
             raise ArtifactError(f"{path}: row group {group}: column '{c}': unreadable ({_one_line(e)})") from None
-        if values_crc32(out[c]) != crcs[c]:
+        if c in WIDTHS:
+            v = np.empty((tab.num_rows, len(parts)), np.float32)
+            for k, p in enumerate(parts):
+                v[:, k] = p
+            v.flags.writeable = False  # as the zero-copy label views: items may be shared (frame cache)
+        else:
+            v = parts[0]
+        if values_crc32(v) != crcs[c]:
             raise ArtifactError(f"{path}: row group {group}: column '{c}': checksum mismatch (corrupt shard)")
+        out[c] = v
     return out

@@ -218,6 +218,7 @@ def _stats(
 ) -> dict[str, Any]:
     """The manifest's simulation summary: sizes, times, bounds and the worst value of every quality figure."""
     q = list(quality.values())
+    steps = int(sum(r["steps"] for r in results))
     worst = {
         k: (max if k != "min_sdf" else min)(float(x[k]) for x in q)
         for k in ("penetrating", "min_sdf", "body_crossings", "self_crossings", "stretch_p99", "stretch_max")
@@ -227,9 +228,10 @@ def _stats(
             "cloth_vertices": len(rest.vertices),
             "cloth_faces": len(rest.faces),
             "drive_frames": drive_frames,
-            "solver_steps": int(sum(r["steps"] for r in results)),
+            "solver_steps": steps,
             "cpu_s": round(cpu, 2),
-            "s_per_drive_frame_per_core": round(cpu / max(drive_frames, 1), 4),
+            # CPU seconds per simulated 1/fps (`substeps` solver steps), one process: warp's CPU kernels use 1 thread
+            "s_per_frame_per_core": round(cpu / max(steps, 1) * garment.sim.substeps, 4),
             "drape_cpu_s": round(float(base["drape_cpu_s"]), 2),
             "simulate_wall_s": round(wall, 2),
             "resumed_sequences": int(sum(bool(r["resumed"]) for r in results)),

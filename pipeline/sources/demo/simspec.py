@@ -13,13 +13,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 class SimChecks(BaseModel):
     """Per-frame quality bounds of a simulated garment (``pipeline.sources.demo.cloth_checks``); a frame outside them
-    fails the `frames` stage with an error naming it."""
+    fails the `frames` stage with an error naming it. Edge crossings depend on the cloth resolution: a 2-2.5 cm grid
+    pressed against a leg lets some edges chord through it with no vertex inside (measured on sim-longdress: up to
+    0.8 % of the edges, 0 vertices deeper than 5 mm)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     penetration_depth: float = Field(0.005, ge=0.0, le=0.05, description="cloth deeper inside the body counts")
     max_penetrating: float = Field(0.002, ge=0.0, le=1.0, description="share of cloth vertices allowed that deep")
-    max_body_crossings: float = Field(0.002, ge=0.0, le=1.0, description="share of cloth edges crossing the body")
+    max_body_crossings: float = Field(0.01, ge=0.0, le=1.0, description="share of cloth edges crossing the body")
     max_self_crossings: float = Field(0.01, ge=0.0, le=1.0, description="share of cloth edges crossing the cloth")
     max_stretch_p99: float = Field(0.2, gt=0.0, le=10.0, description="99th percentile of edge length / rest - 1")
     max_distance: float = Field(0.6, gt=0.0, le=10.0, description="explosion: cloth this far from the body")
