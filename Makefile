@@ -45,6 +45,7 @@ bench: install
 	$(BIN)/python benchmarks/loader.py
 	$(BIN)/python benchmarks/train_step.py
 	$(BIN)/python benchmarks/view.py
+	$(BIN)/python benchmarks/timings.py
 
 fidelity: install  ## hybrid vs deform-only, 3 seeds, both protocols, on demo-longdress + demo-skirt (CPU, ~30 min)
 	$(BIN)/python benchmarks/fidelity.py

@@ -41,7 +41,7 @@ from model.eval.report import protocol_names, summary
 from model.train.checkpoints import CHECKPOINT, load_checkpoint
 from model.train.config import TrainConfig, load_config_file
 from model.train.loop import train
-from pipeline.engine.io import atomic_write_text, write_json
+from pipeline.engine.io import atomic_write_text, read_json, write_json
 from pipeline.errors import FreeclothError
 
 HERE = Path(__file__).resolve().parent
@@ -81,13 +81,16 @@ def run_config(spec: dict[str, Any], subject: str, variant: str, seed: int) -> T
 def ensure_trained(
     cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, steps: int | None, fresh: bool
 ) -> dict[str, Any]:
-    """Train unless `run_dir` holds a finished checkpoint of exactly `cfg` (at `steps` when given); returns
+    """Train unless `run_dir` holds a finished checkpoint of exactly `cfg` (at `steps` when given) trained on these
+    very `shards` (another shards key — new data, a new cut map or shard format — retrains); returns
     {"seconds", "step", "reused"}."""
     ckpt = run_dir / CHECKPOINT
     if ckpt.is_file() and not fresh:
         stored = load_checkpoint(ckpt)
         done = int(stored["step"]) >= steps if steps else int(stored["epoch"]) >= cfg.epochs
-        if TrainConfig.model_validate(stored["config"]) == cfg and done:
+        meta = run_dir / "config.json"
+        same_data = meta.is_file() and Path(read_json(meta).get("shards", "")) == shards
+        if TrainConfig.model_validate(stored["config"]) == cfg and done and same_data:
             return {"seconds": None, "step": int(stored["step"]), "reused": True}
     if run_dir.exists():
         shutil.rmtree(run_dir)

@@ -18,7 +18,8 @@ Sides (same frames of a demo subject's `shards` artifact, built first if missing
   returns and collates (cano_verts, body_bary, body_tris, default_mask) nor for pytorch3d's Meshes objects.
 - ours (bones): what `freecloth train` reads (`train_columns`: bones + scan; shard schema 3, one float32 column per
   vector component), collated; then in the main process, on the device, the work the model does there
-  (model/train/data.py skin_vertices, model/net/surface.py point_transforms, FreeCloth.condition of the `--preset`
+  (model/train/data.py skin_vertices with the training loop's weights: sparse CSR on the CPU, dense on a GPU;
+  model/net/surface.py point_transforms, FreeCloth.condition of the `--preset`
   model config, default official) plus building body_pc. skin_vertices and the blends keep a vertex-major memory
   order, so ours' body_verts and transf are strided views (printed below), as training hands them to the model; the
   official ones are contiguous. Ours also computes the per-point translations (the model needs them), which the
@@ -59,7 +60,7 @@ from model.train.data import (
     FrameDataset,
     ShardReader,
     collate,
-    dense_skin_weights,
+    device_skin_weights,
     skin_vertices,
     train_columns,
 )
@@ -191,10 +192,9 @@ class OursToDevice:
     def __init__(self, shards: Path, model: FreeCloth, n_bones: int, device: torch.device):
         sub = load_npz(shards / "subject.npz")
         self.model, self.device = model, device
-        self.skin = (
-            dense_skin_weights(sub["skin_indices"], sub["skin_weights"], n_bones).to(device),
-            torch.from_numpy(sub["canonical_vertices"]).to(device),
-        )
+        weights = device_skin_weights(sub["skin_indices"], sub["skin_weights"], n_bones, device)  # as training
+        self.skin = (weights, torch.from_numpy(sub["canonical_vertices"]).to(device))
+        self.body_const = torch.cat([model.body_canonical, model.body_normal], dim=-1)  # body_pc's constant (N, 6)
         self.parts: dict[str, float] | None = None
 
     def _tick(self, name: str, t0: float) -> float:
@@ -207,16 +207,18 @@ class OursToDevice:
         dev, m = self.device, self.model
         t = time.process_time()
         if "bones" in batch:
-            verts, transforms = skin_vertices(batch["bones"].to(dev, non_blocking=True), *self.skin)
+            bones = batch["bones"].to(dev, non_blocking=True)
+            verts, transforms = skin_vertices(bones, *self.skin)
             t = self._tick("skin_vertices", t)
         else:
             verts = batch["verts_xyz"].to(dev, non_blocking=True)
             transforms = batch["verts_transform"].to(dev, non_blocking=True)
         posed, rot, _ = point_transforms(verts, transforms, m.body_corners, m.body_bary, m.body_canonical)
         t = self._tick("point_transforms", t)
-        b = verts.shape[0]
-        const = torch.cat([m.body_canonical, m.body_normal], dim=-1).expand(b, -1, -1)
-        body_pc = torch.cat([posed, const], dim=-1)
+        b, n = posed.shape[:2]
+        body_pc = posed.new_empty(b, n, 9)  # two copies in place, no expanded constant concatenated
+        body_pc[..., :3] = posed
+        body_pc[..., 3:] = self.body_const
         t = self._tick("body_pc", t)
         n_sets = int(getattr(m, "n_condition_sets", 1))  # a pool of leg sample sets: one drawn per item, as training
         cond = m.condition(verts, torch.randint(0, n_sets, (b,), device=dev)) if n_sets > 1 else m.condition(verts)
@@ -379,17 +381,17 @@ def print_rows(timings: dict[str, Timing], workers: int, batch: int) -> None:
             ratio = f"  | official/ours: first {ref.first / t.first:5.2f}x steady {ref.steady / t.steady:5.2f}x"
             ratio += f" CPU {ref.cpu / t.cpu:5.2f}x"
         print(
-            f"  workers {workers}  {name:20s}: first {t.first * 1e3:6.1f}  steady {t.steady * 1e3:6.1f} "
+            f"  workers {workers}  {name:22s}: first {t.first * 1e3:6.1f}  steady {t.steady * 1e3:6.1f} "
             f"({batch / t.steady:5.1f} frames/s)  CPU {t.cpu * 1e3:5.1f} ms/frame{ratio}"
         )
 
 
-def profile(official: OfficialReSynth, ours: OursToDevice, datasets: dict[str, FrameDataset], batch: int) -> None:
+def profile(official: OfficialReSynth, sides: dict[str, tuple[FrameDataset, OursToDevice]], batch: int) -> None:
     """Where the time goes, workers 0, no cache: CPU ms per frame of each piece (process time: load-independent)."""
     n = 2 * batch
     parts = profile_official(official, n)
     print("  official: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()) + f" (sum {sum(parts.values()):.1f})")
-    for name, ds in datasets.items():
+    for name, (ds, ours) in sides.items():
         ours.parts = {}
         t_read = t_coll = 0.0
         for s in range(0, n, batch):
@@ -482,7 +484,8 @@ def main() -> None:
                         )
                 print_rows(timings, workers, args.batch)
         print(f"\nprofile, workers 0, no cache, CPU ms per frame (load average now {os.getloadavg()[0]:.2f}):")
-        profile(official, ours, {"ours (bones)": bones_ds, "ours (ReSynth path)": resynth_path(root)}, args.batch)
+        sides_p = {"ours (bones)": (bones_ds, ours), "ours (ReSynth path)": (resynth_path(root), ours)}
+        profile(official, sides_p, args.batch)
 
 
 def _to(device: torch.device) -> Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:

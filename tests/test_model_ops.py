@@ -220,6 +220,70 @@ def test_bary_interpolate_reproduces_linear_functions(layout: str) -> None:
     assert torch.allclose(x.grad, grad[None, :, None] * torch.arange(4.0), atol=1e-6)
 
 
+@pytest.mark.parametrize("layout", ["batch-major", "vertex-major"])
+def test_per_item_corners_match_a_loop_over_items(layout: str) -> None:
+    """corner_values / bary_interpolate with a different point set per item (the generator condition's sample sets)
+    against indexing each item on its own, on either memory layout, and the gradient w.r.t. the values."""
+    from model.net.surface import bary_interpolate, corner_values
+
+    feats = _rand(3, 25, seed=16)
+    if layout == "vertex-major":
+        feats = feats.transpose(0, 1).contiguous().transpose(0, 1)
+    g = torch.Generator().manual_seed(17)
+    tri = torch.randint(0, 25, (3, 40, 3), generator=g)
+    bary = torch.rand(3, 40, 3, generator=g)
+    corners = corner_values(feats, tri)
+    assert corners.shape == (3, 3, 40, 3)
+    for i in range(3):
+        for k in range(3):
+            assert torch.equal(corners[k, i], feats[i][tri[i, :, k]])
+    want = torch.stack([sum(bary[i, :, k : k + 1] * feats[i][tri[i, :, k]] for k in range(3)) for i in range(3)])
+    assert torch.allclose(bary_interpolate(feats, tri, bary), want, atol=1e-6)
+    x = feats.detach().requires_grad_(True)
+    bary_interpolate(x, tri, bary).sum().backward()
+    grad = torch.stack([torch.zeros(25).index_add_(0, tri[i].reshape(-1), bary[i].reshape(-1)) for i in range(3)])
+    assert torch.allclose(x.grad, grad[..., None].expand(-1, -1, 3), atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+def test_skinning_and_point_transforms_match_an_independent_lbs() -> None:
+    """skin_vertices (dense and sparse weights) and point_transforms on a random pose against the per-vertex LBS
+    transforms computed by looping over the influences and blended point by point in float64."""
+    from model.net.surface import point_transforms
+    from model.train.data import dense_skin_weights, skin_vertices
+
+    g = torch.Generator().manual_seed(18)
+    b, j, v, q = 2, 6, 40, 50
+    skew = torch.randn(b, j, 3, 3, generator=g, dtype=torch.float64)
+    rot_bones = torch.linalg.matrix_exp(skew - skew.transpose(-1, -2))  # random rotations
+    bones = torch.cat([rot_bones, torch.randn(b, j, 3, 1, generator=g, dtype=torch.float64)], -1)
+    idx = torch.randint(0, j, (v, 3), generator=g)  # duplicates add up, as in dense_skin_weights
+    w = torch.rand(v, 3, generator=g, dtype=torch.float64)
+    w = w / w.sum(1, keepdim=True)
+    canon = torch.randn(v, 3, generator=g, dtype=torch.float64)
+    corners = torch.randint(0, v, (q, 3), generator=g)
+    bary = torch.rand(q, 3, generator=g, dtype=torch.float64)
+    bary = bary / bary.sum(1, keepdim=True)
+    # independent: per-vertex transforms by looping over the K influences, then per-point blends by indexing
+    t_v = sum(w[:, k, None, None, None] * bones[:, idx[:, k]].transpose(0, 1) for k in range(3)).transpose(0, 1)
+    x_v = (t_v[..., :3] @ canon[..., None])[..., 0] + t_v[..., 3]
+    rot_want = sum(bary[:, k, None, None] * t_v[:, corners[:, k], :, :3] for k in range(3))
+    posed_want = sum(bary[:, k, None] * x_v[:, corners[:, k]] for k in range(3))
+    pc = sum(bary[:, k, None] * canon[corners[:, k]] for k in range(3))
+    trans_want = posed_want - (rot_want @ pc[..., None])[..., 0]
+
+    weights = dense_skin_weights(idx.numpy(), w.numpy(), j)
+    bones32, canon32, bary32, pc32 = bones.float(), canon.float(), bary.float(), pc.float()
+    for wts in (weights, weights.to_sparse_csr()):
+        xyz, t = skin_vertices(bones32, wts, canon32)
+        assert torch.allclose(xyz.double(), x_v, atol=1e-5) and torch.allclose(t.double(), t_v, atol=1e-5)
+    posed, rot, trans = point_transforms(xyz, t, corners, bary32, pc32)
+    assert rot.shape == (b, q, 3, 3) and trans.shape == (b, q, 3)
+    assert torch.allclose(posed.double(), posed_want, atol=1e-5)
+    assert torch.allclose(rot.double(), rot_want, atol=1e-5)
+    assert torch.allclose(trans.double(), trans_want, atol=1e-5)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_ops_on_cuda_match_cpu() -> None:
     pts = _rand(2, 600, seed=13)

@@ -164,7 +164,7 @@ def test_local_executor_runs_subjects_side_by_side_in_processes(tmp_path) -> Non
 def test_temp_folders_of_other_hosts_are_kept_until_old(tmp_path) -> None:
     """On a cluster's shared cache another node's pid cannot be checked from here: its temp folder is stale only
     when untouched for a day; this host's are checked by pid (dead -> stale), and pre-host names too."""
-    from pipeline.engine.cache import FOREIGN_TMP_STALE_S, HOST, parse_tmp_name
+    from pipeline.engine.tmpnames import FOREIGN_TMP_STALE_S, HOST, parse_tmp_name
 
     cache = Cache(tmp_path / "cache")
     mine = cache.new_tmp("frames")

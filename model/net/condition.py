@@ -21,11 +21,10 @@ Flips (`ModelConfig.flip`, per batch element):
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from model.net import ops
 from model.net.encoders import PointNet2Topology
+from model.net.surface import bary_interpolate, blend_corners, corner_values
 from pipeline.body.parts import LEG_PARTS, Part
 
 __all__ = ["FLIP_SWAP", "condition_rows", "flip_condition", "gather_condition", "select_topology"]
@@ -65,14 +64,6 @@ def flip_condition(cond: Tensor, flip: Tensor | None = None, mode: str = "mirror
     return torch.where(flip.to(cond.device).view(-1, 1, 1, 1), flipped, cond)
 
 
-def _gather_bary(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
-    """Per-item barycentric blend: values (B, V, C), corners (B, Q, 3) int64, bary (B, Q, 3) → (B, Q, C)."""
-    out = ops.gather_points(values, corners[..., 0]) * bary[..., 0:1].to(values.dtype)
-    for k in (1, 2):
-        out = out + ops.gather_points(values, corners[..., k]) * bary[..., k : k + 1].to(values.dtype)
-    return out
-
-
 def gather_condition(
     verts: Tensor,
     corners: Tensor,
@@ -90,17 +81,19 @@ def gather_condition(
     """
     b = verts.shape[0]
     _, p, n_leg, _ = corners.shape
-    c = corners[sets].reshape(b, p * n_leg, 3)
-    w = bary[sets].reshape(b, p * n_leg, 3)
-    posed = _gather_bary(verts, c, w)
+    c = corners.index_select(0, sets).reshape(b, p * n_leg, 3)
+    w = bary.index_select(0, sets).reshape(b, p * n_leg, 3).to(verts.dtype)
+    tri = corner_values(verts, c)  # (3, B, Q, 3): the corners once, for the posed point and the face normal
+    out = verts.new_empty(b, p * n_leg, 9)  # written in place: no concatenation copy
+    out[..., :3] = canonical.index_select(0, sets).reshape(b, p * n_leg, 3)
+    out[..., 3:6] = blend_corners(tri, w)
     if vertex_normals is not None:
-        normal = _gather_bary(vertex_normals, c, w)
+        normal = bary_interpolate(vertex_normals, c, w)
     else:
-        v0, v1, v2 = (ops.gather_points(verts, c[..., k]) for k in range(3))
-        normal = torch.cross(v1 - v0, v2 - v0, dim=-1)
-    normal = F.normalize(normal, dim=-1)
-    shape = (b, p, n_leg, 3)
-    return torch.cat([canonical[sets], posed.reshape(shape), normal.reshape(shape)], dim=-1)
+        normal = torch.linalg.cross(tri[1] - tri[0], tri[2] - tri[0], dim=-1)
+    # F.normalize's division, written into the slice
+    out[..., 6:] = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return out.view(b, p, n_leg, 9)
 
 
 def condition_rows(

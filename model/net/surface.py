@@ -14,13 +14,40 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["apply_transform", "bary_interpolate", "mesh_vertex_normals", "point_transforms", "rotate_normals"]
+__all__ = [
+    "apply_transform",
+    "bary_interpolate",
+    "blend_corners",
+    "corner_values",
+    "mesh_vertex_normals",
+    "point_transforms",
+    "rotate_normals",
+]
+
+
+def corner_values(values: Tensor, corners: Tensor) -> Tensor:
+    """The per-vertex values at each point's three corners, with a different point set per batch item: values
+    (B, V, C), corners (B, Q, 3) int64 vertex ids → (3, B, Q, C), corner k's values contiguous in [k]. One
+    index_select over the vertex-major (V·B, C) rows (no copy for a (B, V, C) view of (V, B, C) storage, as
+    `model.train.data.skin_vertices` gives), cheaper on CPU than gathers along dim 1 of a strided (B, V, C) tensor.
+    Differentiable w.r.t. values."""
+    b, v, c = values.shape
+    rows = values.transpose(0, 1).reshape(v * b, c)
+    item = torch.arange(b, device=corners.device).view(1, b, 1)
+    idx = corners.permute(2, 0, 1) * b + item  # (3, B, Q)
+    return rows.index_select(0, idx.reshape(-1)).view(3, *corners.shape[:2], c)
+
+
+def blend_corners(tri: Tensor, bary: Tensor) -> Tensor:
+    """Σ_k bary[..., k] · tri[k]: tri (3, B, Q, C) from `corner_values`, bary (B, Q, 3) → (B, Q, C)."""
+    w = bary.to(tri.dtype)
+    return (tri[0] * w[..., 0:1]).addcmul_(tri[1], w[..., 1:2]).addcmul_(tri[2], w[..., 2:3])
 
 
 def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
     """Barycentric blend of per-vertex values: values (B, V, C), corners (Q, 3) int64 vertex ids, bary (Q, 3)
     → (B, Q, C) = Σ_k bary[:, k] · values[:, corners[:, k]] (may be a non-contiguous view). Differentiable w.r.t.
-    values.
+    values. Per-item points: corners and bary (B, Q, 3) → the blend of `corner_values`.
 
     On CPU it is one sparse (Q, V) x (V, B·C) product on the vertex-major values (free for a (B, V, C) view of
     (V, B, C) storage, as `model.train.data.skin_vertices` gives; else one transpose copy), because three gathers
@@ -28,6 +55,8 @@ def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
     torch's on one core; benchmarks/loader.py times what uses it), torch's sparse CSR one when it is. Elsewhere, and
     for reduced precision, the gathers."""
     b, v, c = values.shape
+    if corners.dim() == 3:
+        return blend_corners(corner_values(values, corners), bary)
     if values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
         q = corners.shape[0]
         dense = values.transpose(0, 1).reshape(v, b * c)
@@ -62,18 +91,21 @@ def point_transforms(
     """
     b, v = verts_transform.shape[:2]
     posed = bary_interpolate(verts_xyz, corners, bary)
+    # all 12 channels, then R sliced: a free view of (B, V, 3, 4) in either memory order; picking the 9 rotation
+    # channels first costs a copy and saved nothing on batch-major input (measured)
     rows = verts_transform[..., :3, :].reshape(b, v, 12)
-    if rows.transpose(0, 1).is_contiguous():  # vertex-major (`skin_vertices`): blend all 12 (no copy), slice R
-        rot = bary_interpolate(rows, corners, bary).view(b, -1, 3, 4)[..., :3]
-    else:  # batch-major: the blend transposes its input anyway, so only the 9 rotation channels
-        rot = bary_interpolate(verts_transform[..., :3, :3].reshape(b, v, 9), corners, bary).view(b, -1, 3, 3)
-    # t = posed - R p_c as three multiply-adds over R's columns: they keep the blend's (Q, B) memory order, where an
-    # einsum on the strided view costs about twice as much
+    rot = bary_interpolate(rows, corners, bary).view(b, -1, 3, 4)[..., :3]
+    return posed, rot, _translation(rot, posed, canonical)
+
+
+def _translation(rot: Tensor, posed: Tensor, canonical: Tensor) -> Tensor:
+    """t = posed - R p_c: rot (B, Q, 3, 3), posed (B, Q, 3), canonical (Q, 3) → (B, Q, 3). Three multiply-adds over
+    R's columns: they keep the blends' (Q, B) memory order, where an einsum on the strided view costs about twice as
+    much; the sums in place, into one buffer."""
     pc = canonical.to(rot.dtype)
     rp = rot[..., 0] * pc[:, 0:1]
-    rp = rp.addcmul(rot[..., 1], pc[:, 1:2]).addcmul(rot[..., 2], pc[:, 2:3])
-    trans = posed - rp
-    return posed, rot, trans
+    rp.addcmul_(rot[..., 1], pc[:, 1:2]).addcmul_(rot[..., 2], pc[:, 2:3])
+    return posed - rp
 
 
 def apply_transform(rot: Tensor, trans: Tensor, points: Tensor) -> Tensor:

@@ -8,6 +8,7 @@ opened lazily per process, so the datasets are safe to pickle into DataLoader wo
 from __future__ import annotations
 
 import os
+import warnings
 import zipfile
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import scipy.sparse
 import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
@@ -247,21 +249,48 @@ def dense_skin_weights(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bon
     return torch.zeros(len(idx), n_bones).index_put_((rows, idx), w, accumulate=True)
 
 
+def device_skin_weights(
+    skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int, device: torch.device
+) -> torch.Tensor:
+    """The (V, J) skin weights `skin_vertices` takes on `device`: sparse CSR on the CPU (scipy's product, ~2.5 bones
+    per vertex), dense on a GPU (one matmul)."""
+    w = dense_skin_weights(skin_indices, skin_weights, n_bones)
+    if device.type != "cpu":
+        return w.to(device)
+    with warnings.catch_warnings():  # torch flags its CSR layout "beta"; only its three arrays are used
+        warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta", UserWarning)
+        return w.to_sparse_csr()
+
+
 def skin_vertices(
     bones: torch.Tensor, weights: torch.Tensor, canonical: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Linear blend skinning on any device: per-vertex transforms and posed vertices from bone transforms.
 
     bones: (B, J, 3, 4); weights: (V, J) dense (`dense_skin_weights`: one matmul, cheaper on CPU than gathering
-    (B, V, K, 3, 4) bone transforms); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4),
+    (B, V, K, 3, 4) bone transforms) or its `.to_sparse_csr()` (on CPU without gradient: scipy's sparse product,
+    faster still); canonical: (V, 3) -> verts_xyz (B, V, 3), verts_transform (B, V, 3, 4),
     T_i = sum_j w_ij bones_j, x_i = T_i [c_i, 1]. Both are views of vertex-major (V, B, ...) storage: one
     (V, J) @ (J, B * 12) product (wider than B products of 12 columns, so faster), and the layout the blends of
     `model.net.surface.point_transforms` read without a transpose copy; `.contiguous()` gives batch-major.
     """
     b, j = bones.shape[:2]
-    t = (weights @ bones.reshape(b, j, 12).transpose(0, 1).reshape(j, b * 12)).view(-1, b, 3, 4)
+    x = bones.reshape(b, j, 12).transpose(0, 1).reshape(j, b * 12)
+    if (
+        weights.layout == torch.sparse_csr
+        and x.device.type == "cpu"
+        and not (torch.is_grad_enabled() and bones.requires_grad)
+    ):  # scipy's CSR product: ~2.5 bones per vertex, faster than the dense one (benchmarks/loader.py 'proposed')
+        w = scipy.sparse.csr_matrix(
+            (weights.values().numpy(), weights.col_indices().numpy(), weights.crow_indices().numpy()),
+            shape=tuple(weights.shape),
+        )
+        t = torch.from_numpy(w @ x.to(weights.dtype).numpy()).view(-1, b, 3, 4)
+    else:
+        t = (weights @ x).view(-1, b, 3, 4)
     c = canonical[:, None].to(t.dtype)  # (V, 1, 3); R c + t as multiply-adds over R's columns (cheaper than einsum)
-    xyz = t[..., 3].addcmul(t[..., 0], c[..., 0:1]).addcmul(t[..., 1], c[..., 1:2]).addcmul(t[..., 2], c[..., 2:3])
+    xyz = t[..., 3].addcmul(t[..., 0], c[..., 0:1])
+    xyz.addcmul_(t[..., 1], c[..., 1:2]).addcmul_(t[..., 2], c[..., 2:3])  # in place: one buffer
     return xyz.transpose(0, 1), t.transpose(0, 1)
 
 

@@ -50,7 +50,7 @@ from model.train.config import RESUME_MUTABLE, TrainConfig, resolve_device
 from model.train.data import (
     FrameDataset,
     collate,
-    dense_skin_weights,
+    device_skin_weights,
     load_subject_constants,
     skin_vertices,
     train_columns,
@@ -110,7 +110,7 @@ class _Run:
     device: torch.device
     key: str  # cut-map artifact key of the shards
     dataset: FrameDataset
-    skin: tuple[torch.Tensor, torch.Tensor] | None  # (dense weights, canonical vertices) when skinning on the device
+    skin: tuple[torch.Tensor, torch.Tensor] | None  # (skin weights, canonical vertices) when skinning on the device
     model: FreeCloth
     optimizer: torch.optim.Optimizer
     scaler: torch.amp.GradScaler
@@ -179,14 +179,14 @@ def _resume_checkpoint(cfg: TrainConfig, run_dir: Path, key: str) -> dict[str, A
 def _device_skinning(
     shards_dir: Path, columns: Mapping[str, Any], dataset: FrameDataset, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """(dense skin weights (V, J), canonical vertices (V, 3)) on `device` when the shards store bones instead of
-    vertices (the vertices are then skinned from the per-frame bones on the training device), else None."""
+    """(skin weights (V, J): `device_skin_weights`, canonical vertices (V, 3)) on `device` when the shards store bones
+    instead of vertices (the vertices are then skinned from the per-frame bones on the training device), else None."""
     if "verts" in columns:
         return None
     sub = load_subject_constants(shards_dir)
     n_bones = dataset.reader.bones.shape[1] if dataset.reader.bones is not None else 0
     return (
-        dense_skin_weights(sub["skin_indices"], sub["skin_weights"], n_bones).to(device),
+        device_skin_weights(sub["skin_indices"], sub["skin_weights"], n_bones, device),
         torch.from_numpy(sub["canonical_vertices"]).to(device),
     )
 

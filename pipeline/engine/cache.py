@@ -20,11 +20,8 @@ import functools
 import importlib
 import os
 import platform
-import re
 import shutil
-import socket
 import time
-import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -37,6 +34,7 @@ from pipeline.engine.executors import Executor, LocalExecutor
 from pipeline.engine.io import fsync_dir, read_json, sha256_file, write_json
 from pipeline.engine.manifest import MANIFEST, key_of, read_manifest, seal
 from pipeline.engine.manifest import verify as verify  # re-exported: `from pipeline.engine.cache import verify`
+from pipeline.engine.tmpnames import FOREIGN_TMP_STALE_S, HOST, alive, parse_tmp_name, tmp_name
 from pipeline.errors import ArtifactError, FreeclothError
 
 T = TypeVar("T")
@@ -196,7 +194,7 @@ class Cache:
                         continue
                 except FileNotFoundError:
                     continue
-            elif pid is not None and _alive(pid):
+            elif pid is not None and alive(pid):
                 continue
             out.append(p)
         return out
@@ -219,37 +217,6 @@ def _ref_key(p: Path) -> str:
     if not isinstance(ref, dict) or not isinstance(ref.get("key"), str):
         raise ArtifactError(f"{p}: key: missing or not a string (delete the file; the next run rewrites it)")
     return ref["key"]
-
-
-# Temp names carry the host and the pid of the process that writes them: on a cluster's shared cache a pid alone
-# says nothing (another node's pid 1234 is not ours), so only this host's pids are checked for liveness.
-HOST = re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "host"
-FOREIGN_TMP_STALE_S = 24 * 3600.0
-
-
-def tmp_name(prefix: str) -> str:
-    """'<prefix>-@<host>-<pid>-<8 hex>' (the prefix may hold '-'; the '@' marks the host)."""
-    return f"{prefix}-@{HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-
-
-def parse_tmp_name(name: str) -> tuple[str | None, int | None]:
-    """(host, pid) of a `tmp_name`; host None for the pre-host form '<prefix>-<pid>-<hex>', pid None when the name
-    carries none."""
-    parts = name.split("-")
-    if len(parts) < 3 or not parts[-2].isdigit():
-        return None, None
-    host = parts[-3][1:] if parts[-3].startswith("@") else None
-    return host, int(parts[-2])
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 # --------------------------------------------------------------------------------------------------------- running

@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline, tmp_name
+from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline
 from pipeline.engine.io import fsync_dir, read_json
+from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import FreeclothError
 
 RUNS = "runs"
