@@ -3,9 +3,11 @@
 1. Preprocessing: the same K small subjects built from a cold cache to the shards (the whole DAG) by the local
    executor (1 and 2 workers: with several subjects, one forked process per subject, up to the worker count, each
    running its DAG serially) and by Ray (a local Ray of 1 and 2 CPUs; every stage and frame a task, subjects side by
-   side). Every configuration does the same work and writes hash-identical artifacts (checked and
-   printed). Figures: frames/s and subjects/min of the whole DAG (every stage, cold start of the pool / workers
-   included; Ray's own start-up printed apart).
+   side). Every configuration does the same work and writes hash-identical artifacts (checked and printed). A
+   warm-up subject first compiles warp's kernels into a kernel cache every configuration shares (the one-time cost
+   of a machine's first run), so the first configuration timed does not pay for the others. Figures: frames/s and
+   subjects/min of the whole DAG (every stage, cold start of the pool / workers included; Ray's own start-up
+   printed apart).
 2. Ray's overhead: start-up, and per task on warm workers (a bare no-op task, and a no-op item through
    `RayExecutor.map`, which adds the initializer hand-off and the failure bookkeeping).
 3. Training, tiny preset on one subject's shards, the same global batch (2 frames): 1 process (1 torch thread),
@@ -78,7 +80,9 @@ def make_subjects(folder: Path, k: int, frames: int, sim: bool, garments: tuple[
     return out
 
 
-def fresh_cache(root: Path):
+def fresh_cache(root: Path, warp: Path):
+    """An empty cache sharing the body-model data and warp's kernel cache (`warp`): every configuration builds
+    every artifact, none compiles kernels (the warm-up did, as the first run on a machine does once)."""
     from pipeline.body.anny import default_cache_dir
     from pipeline.engine.cache import Cache
 
@@ -86,7 +90,21 @@ def fresh_cache(root: Path):
     models.mkdir(parents=True, exist_ok=True)
     root.mkdir(parents=True)
     (root / "models").symlink_to(models, target_is_directory=True)
+    warp.mkdir(parents=True, exist_ok=True)
+    (root / "warp").symlink_to(warp, target_is_directory=True)
     return Cache(root)
+
+
+def warm_up(subject, work: Path) -> float:
+    """One small subject through the whole DAG on a throwaway cache, in this process: warp compiles its kernels into
+    the shared kernel cache, and this process has the libraries imported, before any configuration is timed (the
+    serial configuration runs here, the pool's children are forked from here: without it the first configuration
+    timed would pay for both). Returns its seconds."""
+    from pipeline.engine.executors import LocalExecutor
+
+    t0 = time.perf_counter()
+    preprocess([subject], fresh_cache(work / "cache-warm-up", work / "warp"), LocalExecutor(1))
+    return time.perf_counter() - t0
 
 
 def preprocess(subjects, cache, executor) -> tuple[float, list]:
@@ -119,7 +137,7 @@ def bench_preprocess(subjects, work: Path) -> tuple[list[tuple[str, float, float
     configs = [("process pool, 1 worker", 1, "local"), ("process pool, 2 workers", 2, "local")]
     configs += [("Ray, 1 CPU", 1, "ray"), ("Ray, 2 CPUs", 2, "ray")]
     for name, w, kind in configs:
-        cache = fresh_cache(work / f"cache-{kind}-{w}")
+        cache = fresh_cache(work / f"cache-{kind}-{w}", work / "warp")
         if kind == "local":
             wall, out = preprocess(subjects, cache, LocalExecutor(w))
         else:
@@ -211,7 +229,10 @@ def main() -> None:
         work = Path(tmp)
         (work / "m").mkdir()
         subjects = [load_subject(p) for p in make_subjects(work / "m", args.subjects, args.frames, args.sim, garments)]
-        print("\n1. preprocessing, whole DAG from a cold cache:")
+        (work / "w").mkdir()
+        warm = load_subject(make_subjects(work / "w", 1, 3, args.sim, garments)[0])
+        print(f"\nwarm-up (not in the figures): {warm_up(warm, work):.1f} s, one 3-frame subject in this process")
+        print("\n1. preprocessing, whole DAG from a cold cache (shared: body-model data, warp kernels):")
         rows, same = bench_preprocess(subjects, work)
         print(f"  {'':<24} {'frames/s':>9} {'subjects/min':>13}  vs 1 worker")
         for name, fps, spm in rows:
