@@ -35,12 +35,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
 from model.train import loop
 from model.train.config import TrainConfig
-from model.train.data import collate
-from model.train.schedule import EpochBatchSampler, epoch_batches, epoch_order
+from model.train.schedule import epoch_batches, epoch_order
 from pipeline.body.sdf import BodySDF
 from pipeline.dag import PIPELINE
 from pipeline.engine.cache import Cache
@@ -140,15 +138,7 @@ def instrumented(run: Any, timers: Timers) -> Iterator[None]:
 def batches(run: Any) -> Iterator[dict[str, torch.Tensor]]:
     """The loop's DataLoader (its sampler and collate, `num_workers` of the config), epoch after epoch."""
     cfg = run.cfg
-    sampler = EpochBatchSampler()
-    dl = DataLoader(
-        run.dataset,
-        batch_sampler=sampler,
-        collate_fn=collate,
-        num_workers=cfg.num_workers,
-        persistent_workers=cfg.num_workers > 0,
-        pin_memory=run.device.type == "cuda",
-    )
+    dl, sampler = loop.data_loader(run)
     epoch = 0
     while True:
         sampler.set(epoch_batches(epoch_order(run.n_frames, cfg.seed, epoch), cfg.batch_size, run.min_batch))

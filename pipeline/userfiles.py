@@ -2,32 +2,13 @@
 
 from __future__ import annotations
 
-import tokenize
-import zipfile
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.engine.io import NPY_ERRORS
 from pipeline.errors import FreeclothError
-
-# What numpy may raise for a damaged .npy/.npz (found by tests/test_fuzz_readers.py): a bad zip, a corrupt deflate
-# stream, an npy header that no longer parses as a Python literal, a size beyond memory.
-FILE_ERRORS = (
-    zipfile.BadZipFile,
-    NotImplementedError,  # zipfile: a damaged header naming an unknown compression method or version
-    zlib.error,
-    ValueError,
-    OSError,
-    EOFError,
-    SyntaxError,
-    tokenize.TokenError,
-    OverflowError,
-    MemoryError,
-    KeyError,
-    TypeError,
-)
 
 
 def _one_line(e: BaseException) -> str:
@@ -66,7 +47,7 @@ def load_npy(path: Path) -> np.ndarray:
         return np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise FreeclothError(f"{path}: file not found") from None
-    except FILE_ERRORS as e:
+    except NPY_ERRORS as e:
         raise FreeclothError(f"{path}: not a readable .npy file ({_one_line(e)})") from None
 
 
@@ -79,7 +60,7 @@ class Npz:
             self._z = np.load(self.path, allow_pickle=False)
         except FileNotFoundError:
             raise FreeclothError(f"{self.path}: file not found") from None
-        except FILE_ERRORS as e:
+        except NPY_ERRORS as e:
             raise FreeclothError(f"{self.path}: not a readable .npz file ({_one_line(e)})") from None
         if not hasattr(self._z, "files"):
             raise FreeclothError(f"{self.path}: expected an .npz archive, got a single array")
@@ -101,7 +82,7 @@ class Npz:
             a = np.asarray(self._z[key]).reshape(-1)
         except ValueError:  # an object array would need allow_pickle
             return default
-        except FILE_ERRORS as e:
+        except NPY_ERRORS as e:
             raise FreeclothError(f"{self.path}: {key}: unreadable ({_one_line(e)})") from None
         return str(a[0]) if len(a) else default
 
@@ -110,5 +91,5 @@ class Npz:
             raise FreeclothError(f"{self.path}: missing key '{key}'")
         try:
             return np.asarray(self._z[key])
-        except FILE_ERRORS as e:
+        except NPY_ERRORS as e:
             raise FreeclothError(f"{self.path}: {key}: unreadable ({_one_line(e)})") from None

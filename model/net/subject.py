@@ -87,26 +87,14 @@ class SubjectConstants:
     def from_arrays(cls, arrays: Mapping[str, Any], source: str = "subject arrays") -> SubjectConstants:
         """From numpy arrays / tensors keyed like ``subject.npz``; missing or malformed keys raise `ArtifactError`
         naming `source` and the key."""
-        out: dict[str, Tensor] = {}
-        for key, (kind, ndim) in SUBJECT_KEYS.items():
+        for key in SUBJECT_KEYS:
             if key not in arrays:
                 raise ArtifactError(f"{source}: missing array '{key}'")
-            a = arrays[key]
-            a = a.detach().cpu().numpy() if isinstance(a, Tensor) else np.asarray(a)
-            if a.ndim != ndim or not np.issubdtype(a.dtype, kind):
-                raise ArtifactError(f"{source}: {key}: expected {ndim}-d {kind.__name__}, got {a.dtype} {a.shape}")
-            t = torch.from_numpy(np.ascontiguousarray(a))
-            out[key] = t.long() if np.issubdtype(a.dtype, np.integer) else t.float()
         present = [k for k in POOL_KEYS if k in arrays]
         if len(present) == 1:
             raise ArtifactError(f"{source}: '{present[0]}' without '{(set(POOL_KEYS) - set(present)).pop()}'")
-        for key, (kind, ndim) in POOL_KEYS.items() if present else ():
-            a = arrays[key]
-            a = a.detach().cpu().numpy() if isinstance(a, Tensor) else np.asarray(a)
-            if a.ndim != ndim or not np.issubdtype(a.dtype, kind):
-                raise ArtifactError(f"{source}: {key}: expected {ndim}-d {kind.__name__}, got {a.dtype} {a.shape}")
-            t = torch.from_numpy(np.ascontiguousarray(a))
-            out[key] = t.long() if np.issubdtype(a.dtype, np.integer) else t.float()
+        specs = {**SUBJECT_KEYS, **(POOL_KEYS if present else {})}
+        out = {key: _as_tensor(arrays[key], key, kind, ndim, source) for key, (kind, ndim) in specs.items()}
         consts = cls(**out)
         consts.check(source)
         return consts
@@ -147,3 +135,13 @@ class SubjectConstants:
                 problems.append(f"leg_pool_face: indices must be in [0, {f})")
         if problems:
             raise ArtifactError(f"{source}: " + "; ".join(problems))
+
+
+def _as_tensor(value: Any, key: str, kind: type, ndim: int, source: str) -> Tensor:
+    """One subject array as a contiguous CPU tensor (int64 for integer arrays, float32 otherwise), its rank and
+    dtype kind checked: `ArtifactError` naming `source` and `key`."""
+    a = value.detach().cpu().numpy() if isinstance(value, Tensor) else np.asarray(value)
+    if a.ndim != ndim or not np.issubdtype(a.dtype, kind):
+        raise ArtifactError(f"{source}: {key}: expected {ndim}-d {kind.__name__}, got {a.dtype} {a.shape}")
+    t = torch.from_numpy(np.ascontiguousarray(a))
+    return t.long() if np.issubdtype(a.dtype, np.integer) else t.float()

@@ -298,6 +298,21 @@ def _save(run: _Run, pos: _Position, epoch: int, batch_pos: int, order: np.ndarr
     pos.last_saved = pos.step
 
 
+def data_loader(run: _Run) -> tuple[DataLoader, EpochBatchSampler]:
+    """The training DataLoader over `run.dataset` and its batch sampler (the caller sets each epoch's batches):
+    `num_workers` of the config, persistent workers, pinned memory on CUDA (benchmarks/train_step.py times this one)."""
+    sampler = EpochBatchSampler()
+    loader = DataLoader(
+        run.dataset,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=run.cfg.num_workers,
+        persistent_workers=run.cfg.num_workers > 0,
+        pin_memory=run.device.type == "cuda",
+    )
+    return loader, sampler
+
+
 def _progress(console: Any | None) -> Any:
     """The rich progress bar of a run (disabled without a console)."""
     from rich.progress import (
@@ -470,15 +485,7 @@ def train(
     t_start = time.perf_counter()
     run, ckpt = _setup(cfg, Path(shards_dir), Path(run_dir), resume, subject)
     pos = _restore(run, ckpt)
-    sampler = EpochBatchSampler()
-    loader = DataLoader(
-        run.dataset,
-        batch_sampler=sampler,
-        collate_fn=collate,
-        num_workers=cfg.num_workers,
-        persistent_workers=cfg.num_workers > 0,
-        pin_memory=run.device.type == "cuda",
-    )
+    loader, sampler = data_loader(run)
     result = TrainResult(run.run_dir, run.ckpt_path, run.metrics_path, pos.step, pos.epoch)
     total_steps = cfg.epochs * run.steps_per_epoch
     progress = _progress(console)

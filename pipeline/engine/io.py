@@ -119,8 +119,10 @@ def save_npz(path: Path, compress: bool = True, **arrays: np.ndarray) -> None:
     atomic_write_bytes(Path(path), npz_bytes(arrays, compress=compress))
 
 
-# What numpy / zipfile raise for a damaged npz (tests/test_fuzz_readers.py found the less obvious ones).
-_NPZ_ERRORS = (
+# What numpy / zipfile raise for a damaged .npy/.npz (tests/test_fuzz_readers.py found the less obvious ones): a bad
+# zip, a damaged header naming an unknown compression method, a corrupt deflate stream, an npy header that no longer
+# parses as a Python literal, a size beyond memory.
+NPY_ERRORS = (
     zipfile.BadZipFile,
     NotImplementedError,
     zlib.error,
@@ -129,6 +131,7 @@ _NPZ_ERRORS = (
     EOFError,
     SyntaxError,
     tokenize.TokenError,
+    OverflowError,
     MemoryError,
 )
 
@@ -144,7 +147,7 @@ def load_npz(path: Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ArtifactError(f"{path}: file missing") from None
-    except _NPZ_ERRORS as e:
+    except NPY_ERRORS as e:
         raise ArtifactError(f"{path}: unreadable npz ({' '.join(str(e).split())})") from None
 
 
