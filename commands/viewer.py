@@ -163,6 +163,7 @@ class Viewer:
         self._dirty = True
         self._closing = False
         self._playing = threading.Event()
+        self._play_lock = threading.Lock()  # a pause never races a step already decided
         self._build_gui()
         self._render_thread = threading.Thread(target=self._render_loop, name="freecloth-view-render", daemon=True)
         self._render_thread.start()
@@ -230,28 +231,32 @@ class Viewer:
         self.frame_in.value = 0
 
     def _toggle_play(self) -> None:
-        if self._playing.is_set():
-            self._playing.clear()
-            self.play_in.label, self.play_in.icon = "play", "player-play"
-        else:
-            self._playing.set()
-            self.play_in.label, self.play_in.icon = "pause", "player-pause"
+        with self._play_lock:  # after a pause returns, no further step is requested
+            if self._playing.is_set():
+                self._playing.clear()
+                self.play_in.label, self.play_in.icon = "play", "player-play"
+            else:
+                self._playing.set()
+                self.play_in.label, self.play_in.icon = "pause", "player-pause"
 
     def _play_loop(self) -> None:
         while not self._closing:
             if not self._playing.wait(timeout=0.2):
                 continue
             time.sleep(1.0 / max(float(self.fps_in.value), 1.0))
-            if self._playing.is_set() and not self._closing:
-                nxt = next_in_sequence(self.data.sequences(self._want.split), self._want.index)
-                self.frame_in.value = nxt  # runs the slider's callback: one code path for both
+            with self._play_lock:
+                if self._playing.is_set() and not self._closing:
+                    nxt = next_in_sequence(self.data.sequences(self._want.split), self._want.index)
+                    self.frame_in.value = nxt  # runs the slider's callback: one code path for both
 
     # -------------------------------------------------------------------------------------------------- render
 
     def _set(self, **change: Any) -> None:
         with self._cv:
-            self._want = replace(self._want, **change)
-            self._dirty = True
+            want = replace(self._want, **change)
+            if want == self._want:  # an echo of the current view (a client re-sending a value) is not a new frame
+                return
+            self._want, self._dirty = want, True
             self._cv.notify()
 
     def request(self, **change: Any) -> None:

@@ -152,6 +152,7 @@ def test_served_page_follows_slider_toggles_and_play(browser: Any, data: ViewDat
         assert seen <= set(range(1, 6)), seen  # stays inside the walk sequence
         page.get_by_role("button", name="pause").click()
         wait_for(lambda: not viewer._playing.is_set(), 10, "pause")
+        assert viewer.wait_rendered(timeout=15)  # a step requested before the pause may still be on its way
         still = viewer.renders
         time.sleep(0.5)
         assert viewer.renders == still
