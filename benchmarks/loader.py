@@ -19,11 +19,11 @@ Sides (same frames of a demo subject's `shards` artifact, built first if missing
 - ours (bones): what `freecloth train` reads (`train_columns`: bones + scan; shard schema 3, one float32 column per
   vector component), collated; then in the main process, on the device, the work the model does there
   (model/train/data.py skin_vertices with the training loop's weights: sparse CSR on the CPU, dense on a GPU;
-  model/net/surface.py point_transforms, FreeCloth.condition of the `--preset`
+  model/net/surface.py blend_transforms, FreeCloth.condition of the `--preset`
   model config, default official) plus building body_pc. skin_vertices and the blends keep a vertex-major memory
   order, so ours' body_verts and transf are strided views (printed below), as training hands them to the model; the
-  official ones are contiguous. Ours also computes the per-point translations (the model needs them), which the
-  official item does not.
+  official ones are contiguous. Neither side computes per-point translations (the model places a deformed point at
+  posed + R r, as the official one does).
 - ours (ReSynth path): no bones, as for a ReSynth subject: the per-vertex table (xyz + transform) + scan are read,
   no skinning, the rest as above.
 Configurations: DataLoader workers 0 and 2; without and with a per-process cache of decoded frames (`--cache`), which
@@ -54,7 +54,7 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler
 
 from model.net.config import model_config
 from model.net.freecloth import FreeCloth, SubjectConstants
-from model.net.surface import point_transforms
+from model.net.surface import blend_transforms
 from model.train.data import (
     TRAIN_COLUMNS,
     FrameDataset,
@@ -213,8 +213,8 @@ class OursToDevice:
         else:
             verts = batch["verts_xyz"].to(dev, non_blocking=True)
             transforms = batch["verts_transform"].to(dev, non_blocking=True)
-        posed, rot, _ = point_transforms(verts, transforms, m.body_corners, m.body_bary, m.body_canonical)
-        t = self._tick("point_transforms", t)
+        posed, rot = blend_transforms(verts, transforms, m.body_corners, m.body_bary)
+        t = self._tick("blend_transforms", t)
         b, n = posed.shape[:2]
         body_pc = posed.new_empty(b, n, 9)  # two copies in place, no expanded constant concatenated
         body_pc[..., :3] = posed

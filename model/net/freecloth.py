@@ -48,7 +48,7 @@ from model.net.decoder import PoseDecoder
 from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder
 from model.net.generator import FoldingGenerator
 from model.net.subject import BRANCH_NAMES, DEFORMED, GENERATED, UNCLOTHED, SubjectConstants
-from model.net.surface import apply_transform, bary_interpolate, mesh_vertex_normals, point_transforms, rotate_normals
+from model.net.surface import bary_interpolate, blend_transforms, mesh_vertex_normals, rotate_normals
 from pipeline.body.geometry import face_normals
 from pipeline.errors import ArtifactError
 
@@ -326,9 +326,7 @@ class FreeCloth(nn.Module):
         device = verts_xyz.device
         with _fp32(device):
             verts = verts_xyz.float()
-            posed, rot, trans = point_transforms(
-                verts, verts_transform.float(), self.body_corners, self.body_bary, self.body_canonical
-            )
+            posed, rot = blend_transforms(verts, verts_transform.float(), self.body_corners, self.body_bary)
         nu, s = self.n_unclothed, self.decode_from
         # pose codes per vertex → decoded points s: (the deformed ones, plus the unclothed when they are predicted)
         pose_codes = self.local_encoder(verts)  # (B, V, pose_dim)
@@ -344,12 +342,13 @@ class FreeCloth(nn.Module):
             rot_u, rot_d = rot[:, :nu], rot[:, nu:]
             x_u = posed[:, :nu]
             n_u = rotate_normals(rot_u, nrm_raw[:, :nu].float() if s == 0 else self.body_normal[:nu])
-            canon_d = self.body_canonical[nu:]
-            x_d = apply_transform(rot_d, trans[:, nu:], canon_d.unsqueeze(0) + r_c)
+            # T_i (p_c + r_c) = p_i + R_i r_c: the corrected translation t_i is never needed
+            disp_d = torch.einsum("bqij,bqj->bqi", rot_d, r_c)
+            x_d = posed[:, nu:] + disp_d
             n_d = rotate_normals(rot_d, nrm_raw[:, nu - s :].float())
             residuals = torch.zeros(b, self.n_body_points, 3, device=device, dtype=r_c.dtype)
             residuals = residuals.index_copy(1, self.idx_deformed, r_c)
-            displacement = torch.cat([x_u.new_zeros(b, nu, 3), torch.einsum("bqij,bqj->bqi", rot_d, r_c)], dim=1)
+            displacement = torch.cat([x_u.new_zeros(b, nu, 3), disp_d], dim=1)
         pts, nrms = [x_u, x_d], [n_u, n_d]
         if self.generator is not None:
             sets = self._sets(b, cond_set, device)

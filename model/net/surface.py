@@ -18,6 +18,7 @@ __all__ = [
     "apply_transform",
     "bary_interpolate",
     "blend_corners",
+    "blend_transforms",
     "corner_values",
     "mesh_vertex_normals",
     "point_transforms",
@@ -80,21 +81,30 @@ def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
     return out
 
 
-def point_transforms(
-    verts_xyz: Tensor, verts_transform: Tensor, corners: Tensor, bary: Tensor, canonical: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-point LBS transforms of surface points, corrected so that they map the canonical points onto the mesh.
-
-    verts_xyz (B, V, 3); verts_transform (B, V, 3, 4) (or (B, V, 4, 4)); corners (Q, 3) int64; bary (Q, 3);
-    canonical (Q, 3) the canonical points p_c = Σ b_k v^c_k. Returns (posed (B, Q, 3) = Σ b_k v_k,
-    rotation R (B, Q, 3, 3) = Σ b_k R_k, translation t (B, Q, 3) = posed − R p_c), so that R p_c + t = posed.
-    """
+def blend_transforms(
+    verts_xyz: Tensor, verts_transform: Tensor, corners: Tensor, bary: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Posed surface points and their blended LBS rotations: verts_xyz (B, V, 3); verts_transform (B, V, 3, 4) (or
+    (B, V, 4, 4)); corners (Q, 3) int64; bary (Q, 3) → (posed (B, Q, 3) = Σ b_k v_k, R (B, Q, 3, 3) = Σ b_k R_k).
+    What the model needs: a canonical offset r lands at posed + R r (`point_transforms` gives the equivalent T_i)."""
     b, v = verts_transform.shape[:2]
     posed = bary_interpolate(verts_xyz, corners, bary)
     # all 12 channels, then R sliced: a free view of (B, V, 3, 4) in either memory order; picking the 9 rotation
     # channels first costs a copy and saved nothing on batch-major input (measured)
     rows = verts_transform[..., :3, :].reshape(b, v, 12)
     rot = bary_interpolate(rows, corners, bary).view(b, -1, 3, 4)[..., :3]
+    return posed, rot
+
+
+def point_transforms(
+    verts_xyz: Tensor, verts_transform: Tensor, corners: Tensor, bary: Tensor, canonical: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-point LBS transforms of surface points, corrected so that they map the canonical points onto the mesh.
+
+    As `blend_transforms`, plus canonical (Q, 3) the canonical points p_c = Σ b_k v^c_k. Returns (posed (B, Q, 3),
+    rotation R (B, Q, 3, 3), translation t (B, Q, 3) = posed − R p_c), so that R p_c + t = posed.
+    """
+    posed, rot = blend_transforms(verts_xyz, verts_transform, corners, bary)
     return posed, rot, _translation(rot, posed, canonical)
 
 

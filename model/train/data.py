@@ -55,7 +55,7 @@ class ShardReader:
 
     read(i) -> dict: frame (), pose (P,), body_xyz (N,3), body_normal (N,3), body_transform (N,3,4),
     body_gt_label (N,), verts_xyz (V,3), verts_transform (V,3,4), scan_xyz (S,3), scan_normal (S,3), scan_label (S,).
-    Every read is verified (page checksums, then each column against its CRC-32 in frames.parquet): a corrupt shard
+    Every read is verified (each column against its CRC-32 in frames.parquet): a corrupt shard
     is an ArtifactError naming the file, row group and column, never different data.
     """
 

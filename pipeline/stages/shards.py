@@ -19,7 +19,7 @@ fixed-size lists of schema 2 (benchmarks/loader.py). Row group ``g`` of ``body-<
 hold the same frame. Float columns are lz4 (body: zstd) with byte-stream split. Any Parquet reader (pyarrow, DuckDB,
 Polars) reads them with no freecloth code.
 
-Integrity: page checksums and per-row-group column CRCs, verified on every read (``shards_format``).
+Integrity: page checksums (written) and per-row-group column CRCs (verified on every read), ``shards_format``.
 """
 
 from __future__ import annotations

@@ -8,11 +8,15 @@ benchmarks/loader.py's profile prints the "shard read" CPU ms per frame). Reader
 arrays (`read_row_group`). Schema 2 (fixed-size lists) and older are refused with a one-line error naming the file
 and the field and saying what to re-run (the stage version moved with the schema, so a re-run rebuilds the shards).
 
-Integrity: every page carries a CRC-32 (Parquet page checksums), verified on read; they miss corruption of the
-footer or page headers that changes what is decoded (a flipped type, offset or name), so each row group's vectors
-are also checked against the CRC-32 of their (R, width) C-order values recorded in ``frames.parquet``, whose own
-columns are covered by ``freecloth.content_crc32`` in its key-value metadata. A corrupt file is an ``ArtifactError``
-naming the file (and row group and column), never a silent wrong read.
+Integrity: each row group's columns are checked on every read against the CRC-32 of their decoded (R, width) C-order
+values recorded in ``frames.parquet``, whose own columns are covered by ``freecloth.content_crc32`` in its key-value
+metadata (and by page checksums, verified when it is read). That check is end to end: it catches a damaged page as
+well as a damaged footer or page header that changes what is decoded (a flipped type, offset or name), which Parquet's
+page checksums miss. Every page of a shard still carries its CRC-32 (for other Parquet readers, and for
+``open_shard(..., pages=True)``); the training reader does not verify them a second time: on a 40k-point scan frame
+that costs 0.35 ms of a 1.5 ms read and finds nothing the column CRCs do not (tests/test_shards.py flips bytes
+everywhere). A corrupt file is an ``ArtifactError`` naming the file (and row group and column), never a silent wrong
+read.
 """
 
 from __future__ import annotations
@@ -169,11 +173,12 @@ def read_frames_index(path: Path, tables: Sequence[str] = TABLES) -> pa.Table:
     return ft
 
 
-def open_shard(path: Path, table: str) -> pq.ParquetFile:
-    """A point shard opened for verified reads (memory-mapped, page checksums on)."""
+def open_shard(path: Path, table: str, pages: bool = False) -> pq.ParquetFile:
+    """A point shard opened for verified reads with `read_row_group` (memory-mapped; `pages`: also verify the page
+    checksums, a second check of what the column CRCs cover, see the module docstring)."""
     check_schema(path, table)
     try:
-        return pq.ParquetFile(path, memory_map=True, page_checksum_verification=True)
+        return pq.ParquetFile(path, memory_map=True, page_checksum_verification=pages)
     except READ_ERRORS as e:
         raise ArtifactError(f"{path}: corrupt or truncated Parquet shard ({_one_line(e)})") from None
 
