@@ -275,16 +275,36 @@ class Side:
 @dataclass
 class Timing:
     """first: mean wall s/batch of the first epoch (DataLoader + worker start-up included); steady: median wall
-    s/batch of the later epochs; cpu: CPU s per frame over all epochs, all processes (load-independent)."""
+    s/batch of the later epochs; cpu: CPU s per frame over all epochs, all processes (load-independent);
+    cpu_steady: the same over the later epochs only (workers read from /proc while they run: a long training run,
+    where the workers' start-up is paid once)."""
 
     first: float
     steady: float
     cpu: float
+    cpu_steady: float
 
     def best(self, other: Timing | None) -> Timing:
         if other is None:
             return self
-        return Timing(min(self.first, other.first), min(self.steady, other.steady), min(self.cpu, other.cpu))
+        pairs = zip(
+            (self.first, self.steady, self.cpu, self.cpu_steady),
+            (other.first, other.steady, other.cpu, other.cpu_steady),
+            strict=True,
+        )
+        return Timing(*(min(a, b) for a, b in pairs))
+
+
+def worker_cpu_seconds(dl: DataLoader) -> float:
+    """CPU time so far of a DataLoader's live worker processes (utime + stime from /proc/<pid>/stat)."""
+    it = getattr(dl, "_iterator", None)
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for w in getattr(it, "_workers", []) if it is not None else []:
+        with open(f"/proc/{w.pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime (fields 14, 15 of proc(5))
+    return total
 
 
 def time_side(side: Side, workers: int, epochs: int, batch: int, pin: bool) -> Timing:
@@ -295,7 +315,10 @@ def time_side(side: Side, workers: int, epochs: int, batch: int, pin: bool) -> T
     t0 = time.perf_counter()
     dl = loader_for(side.make_dataset(), side.collate, workers, 0, batch, pin)
     frames = 0
-    for _ in range(epochs):
+    steady0, steady_frames = 0.0, 0
+    for e in range(epochs):
+        if e == 1:  # the first epoch's end: worker start-up and the first reads are behind
+            steady0, steady_frames = time.process_time() + worker_cpu_seconds(dl), frames
         per: list[float] = []
         for b in dl:
             x = side.to_input(b)
@@ -306,13 +329,15 @@ def time_side(side: Side, workers: int, epochs: int, batch: int, pin: bool) -> T
             t0 = t
         per_epoch.append(per)
         t0 = time.perf_counter()
+    steady = (time.process_time() + worker_cpu_seconds(dl) - steady0) / max(frames - steady_frames, 1)
     del dl, b
     g0 = time.process_time()
     gc.collect()  # shuts the persistent workers down, so their CPU time is counted ...
     g = time.process_time() - g0  # ... but the heap walk itself (~0.1 s, the whole process's heap) is not loading
     cpu = (cpu_seconds() - c0 - g) / frames
     later = [x for e in per_epoch[1:] for x in e]
-    return Timing(float(np.mean(per_epoch[0])), float(np.median(later)) if later else float("nan"), cpu)
+    wall_steady = float(np.median(later)) if later else float("nan")
+    return Timing(float(np.mean(per_epoch[0])), wall_steady, cpu, steady if later else float("nan"))
 
 
 def check_equal(official: dict[str, torch.Tensor], ours: dict[str, torch.Tensor], name: str) -> None:
@@ -379,10 +404,11 @@ def print_rows(timings: dict[str, Timing], workers: int, batch: int) -> None:
         ratio = ""
         if name != "official":
             ratio = f"  | official/ours: first {ref.first / t.first:5.2f}x steady {ref.steady / t.steady:5.2f}x"
-            ratio += f" CPU {ref.cpu / t.cpu:5.2f}x"
+            ratio += f" CPU {ref.cpu / t.cpu:5.2f}x (steady {ref.cpu_steady / t.cpu_steady:5.2f}x)"
         print(
             f"  workers {workers}  {name:22s}: first {t.first * 1e3:6.1f}  steady {t.steady * 1e3:6.1f} "
-            f"({batch / t.steady:5.1f} frames/s)  CPU {t.cpu * 1e3:5.1f} ms/frame{ratio}"
+            f"({batch / t.steady:5.1f} frames/s)  CPU {t.cpu * 1e3:5.1f} (steady {t.cpu_steady * 1e3:4.1f}) "
+            f"ms/frame{ratio}"
         )
 
 
@@ -474,7 +500,10 @@ def main() -> None:
                 Side("ours (ReSynth path)", lambda c=cache_mb: resynth_path(root, c), collate, ours),
             ]
             tag = "decoded-frame cache on BOTH sides" if cached else "no cache on either side"
-            print(f"\n[{tag}] wall ms per batch of {args.batch}; CPU ms per frame over all {args.epochs} epochs")
+            print(
+                f"\n[{tag}] wall ms per batch of {args.batch}; CPU ms per frame over all {args.epochs} epochs "
+                "(steady: the epochs after the first, worker start-up excluded)"
+            )
             for workers in args.workers:
                 timings: dict[str, Timing] = {}
                 for _ in range(args.rounds):
