@@ -35,6 +35,7 @@ from commands.view import (
     next_in_sequence,
 )
 from pipeline.engine.io import atomic_write_text
+from pipeline.engine.progress import counted_progress
 from pipeline.readers import LABEL_COLORS
 
 HOST = "127.0.0.1"
@@ -322,7 +323,6 @@ def export_html(
 ) -> Path:
     """Record the frames `indices` of `split` (one every 1 / fps s) into a self-contained HTML file (the viser client,
     the scene and its playback bar in one file; no server, nothing fetched). Returns `path`, written atomically."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     idx = list(indices)
     default = ("scan", "prediction") if "prediction" in data.layers else ("scan", "body")
@@ -333,15 +333,7 @@ def export_html(
         scene = Scene(server, data, first, panel=False)
         scene.show(first)
         rec = server.get_scene_serializer()
-        progress = Progress(
-            TextColumn(f"[bold]export[/bold] {data.subject} {split}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=console is None,
-            transient=True,
-        )
+        progress = counted_progress(f"[bold]export[/bold] {data.subject} {split}", console)
         with progress:
             task = progress.add_task("export", total=len(idx))
             progress.advance(task)

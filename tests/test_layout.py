@@ -87,6 +87,7 @@ MODEL_MAY_IMPORT = {
     "pipeline.errors",
     "pipeline.readers",
     "pipeline.engine.io",
+    "pipeline.engine.progress",  # the shared progress bar, no preprocessing
     "pipeline.body.parts",
     "pipeline.body.sdf",
     "pipeline.body.geometry",

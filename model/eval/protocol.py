@@ -89,6 +89,7 @@ from model.eval.scores import (
 )
 from model.net.freecloth import BRANCH_NAMES
 from pipeline.engine.io import atomic_write_text, write_json
+from pipeline.engine.progress import counted_progress
 from pipeline.readers import gt_scan_mesh_loader
 
 __all__ = ["METRICS_JSON", "METRICS_MD", "TIMINGS_JSON", "evaluate_run"]
@@ -285,19 +286,10 @@ def _index_view(res: RenderResult, j: int) -> RenderResult:
 
 def _evaluate(plan: EvalPlan, t_start: float, console: Any | None) -> dict[str, Any]:
     """Run the frames with a progress bar, aggregate, write ``metrics.json``, ``metrics.md`` and ``timings.json``."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     tally = _Tally(plan.views, [p.name for p in plan.protocols])
     t_setup = time.perf_counter() - t_start
-    progress = Progress(
-        TextColumn(f"[bold]eval[/bold] {plan.info.subject} {plan.info.variant} {plan.split}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        disable=console is None,
-        transient=True,
-    )
+    progress = counted_progress(f"[bold]eval[/bold] {plan.info.subject} {plan.info.variant} {plan.split}", console)
     with progress:
         task = progress.add_task("eval", total=len(plan.indices))
         for k, (i, frame_id) in enumerate(zip(plan.indices, plan.frame_ids, strict=True)):
