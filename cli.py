@@ -101,8 +101,15 @@ class RichReporter:
 
 
 def _run_dag(
-    subject_id: str, targets: list[str], force: list[str] | None = None, workers: int = 2, executor: Any = None
+    subject_id: str,
+    targets: list[str],
+    force: list[str] | None = None,
+    workers: int = 2,
+    executor: Any = None,
+    close: bool = True,
 ) -> dict[str, Any]:
+    """Build `targets` of a subject with the rich stage bars; `close=False` leaves the executor open (for the
+    caller's own tasks after it)."""
     from pipeline.dag import PIPELINE
     from pipeline.subject import find_subject
 
@@ -114,7 +121,7 @@ def _run_dag(
                 subject, cache, targets, force=force or [], reporter=rep, workers=workers, executor=executor
             )
     finally:
-        if executor is not None:
+        if executor is not None and close:
             executor.close()
     return {"subject": subject, "results": res, "cache": cache}
 
@@ -324,29 +331,45 @@ def train(
     amp: Annotated[
         bool | None, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (default: the preset's, off).")
     ] = None,
+    executor: Annotated[
+        str, typer.Option(help="local | ray (preprocessing as Ray tasks, then training as one Ray task).")
+    ] = "local",
+    ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP, envvar="RAY_ADDRESS")] = None,
+    workers: Annotated[
+        int, typer.Option(help="Processes for per-frame preprocessing; with Ray also the training task's CPUs.")
+    ] = 2,
 ) -> None:
     """Train FreeCloth on SUBJECT's shards (preprocessing whatever is missing first). Several processes / GPUs:
-    torchrun --standalone --nproc-per-node N -m cli train SUBJECT ... (DDP; see model/train/distributed.py)."""
+    torchrun --standalone --nproc-per-node N -m cli train SUBJECT ... (DDP; see model/train/distributed.py). On a
+    Ray cluster: --executor ray --ray-address ADDR (the training task asks for a GPU when the cluster has one)."""
+    from functools import partial
+
     from commands.train import train_command
 
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 shows progress and results
         STATE.verbosity = -1
-    train_command(
-        subject=subject,
-        preset=preset,
-        config=config,
-        epochs=epochs,
-        device=device,
-        resume=resume,
-        ablation=ablation,
-        run_dir=run_dir,
-        dry_run=dry_run,
-        seed=seed,
-        amp=amp,
-        cache=_cache(),
-        run_dag=_run_dag,
-        console=_console(),
-    )
+    ex = _executor(executor, workers, ray_address if executor == "ray" else None)
+    try:
+        train_command(
+            subject=subject,
+            preset=preset,
+            config=config,
+            epochs=epochs,
+            device=device,
+            resume=resume,
+            ablation=ablation,
+            run_dir=run_dir,
+            dry_run=dry_run,
+            seed=seed,
+            amp=amp,
+            cache=_cache(),
+            run_dag=partial(_run_dag, workers=workers, executor=ex, close=False),
+            console=_console(),
+            executor=ex,
+            cpus=workers,
+        )
+    finally:
+        ex.close()
 
 
 @app.command("eval")

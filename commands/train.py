@@ -132,11 +132,16 @@ def train_command(
     cache: Any = None,
     run_dag: Callable[..., dict[str, Any]] | None = None,
     console: Any | None = None,
+    executor: Any = None,
+    cpus: int = 2,
 ) -> TrainResult | dict[str, dict[str, int]]:
     """The `freecloth train` command. Returns the `TrainResult`, or the parameter report with `dry_run`.
 
     Under torchrun (`model.train.distributed`) every process runs it: the first to take an artifact's lock builds it
-    and the others wait and reuse it (the cache's per-key locks); rank 0 alone writes the run's files and output."""
+    and the others wait and reuse it (the cache's per-key locks); rank 0 alone writes the run's files and output.
+    With a `RayExecutor` (`--executor ray`) the preprocessing runs on Ray (through `run_dag`) and so does the
+    training, as one task of `cpus` CPUs and one GPU when the cluster has one (`RayExecutor.train_resources`); the
+    cache, hence the run directory, must be on a filesystem the nodes share."""
     from model.train import distributed
 
     cfg = make_config(preset, config, epochs, device, ablation, seed, amp=amp)
@@ -145,38 +150,104 @@ def train_command(
         raise FreeclothError("train: no preprocessing runner given")
     world = distributed.init_from_env(cfg.device)
     try:
+        on_ray = getattr(executor, "name", "local") == "ray"
+        if on_ray and world.size > 1:
+            raise FreeclothError("--executor ray: not under torchrun (one Ray task trains on one device)")
         dag = run_dag(subject, ["shards"])
-        return _train(cfg, dag, subject, preset, config, epochs, device, resume, ablation, run_dir, dry_run, seed, amp,
-                      cache, console if world.main else None)  # fmt: skip
+        shards_dir = Path(dag["results"]["shards"].artifact.path)
+        subject_id = str(getattr(dag.get("subject"), "id", subject))
+        if run_dir is None:
+            if cache is None:
+                raise FreeclothError("train: no --run-dir and no cache to put the run in")
+            run_dir = Path(cache.root) / "runs" / f"{subject_id}-{cfg.run_name}"
+        args = (cfg, shards_dir, subject_id, Path(run_dir), preset, config, epochs, device, resume, ablation, dry_run,
+                seed, amp)  # fmt: skip
+        if on_ray and not dry_run:
+            return _train_on_ray(executor, args, cpus, console)
+        return _train(*args, console if world.main else None)
     finally:
         if world.size > 1:
             distributed.shutdown()
 
 
+def _train_on_ray(executor: Any, args: tuple[Any, ...], cpus: int, console: Any | None) -> TrainResult:
+    """`_train` as one Ray task; the driver's bar follows the run's metrics.jsonl (on the shared filesystem)."""
+    cfg, subject_id, run_dir = args[0], args[2], args[3]
+    res = executor.train_resources(cfg.device, cpus)
+    what = f"{res['num_cpus']:g} CPU" + (", 1 GPU" if "num_gpus" in res else "")
+    follow = _MetricsFollower(run_dir / "metrics.jsonl", f"train {subject_id} on Ray ({what})", console)
+    with follow:
+        result = executor.call(
+            _train_task, cpus, *args, resources=res, where=f"subject {subject_id}, train", poll=follow
+        )
+    assert isinstance(result, TrainResult)  # dry runs never go to Ray
+    if console is not None:
+        console.print(result.summary())
+    return result
+
+
+def _train_task(cpus: int, *args: Any) -> TrainResult | dict[str, dict[str, int]]:
+    """`_train` inside a Ray task: torch's threads = the task's CPUs; no console (the driver shows progress)."""
+    import torch
+
+    torch.set_num_threads(max(1, cpus))
+    return _train(*args, None)
+
+
+class _MetricsFollower:
+    """A rich bar over a run's steps, read from the metrics.jsonl the training writes (`poll()` rereads it)."""
+
+    def __init__(self, path: Path, title: str, console: Any | None) -> None:
+        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.path, self.offset = path, path.stat().st_size if path.is_file() else 0  # a resumed run's old lines
+        self.progress = Progress(
+            SpinnerColumn(), TextColumn(title), TextColumn("{task.fields[step]}"), TimeElapsedColumn(),
+            console=console, disable=console is None, transient=True,
+        )  # fmt: skip
+        self.task = self.progress.add_task("train", total=None, step="starting")
+
+    def __enter__(self) -> _MetricsFollower:
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.progress.stop()
+
+    def __call__(self) -> None:
+        import json
+
+        if not self.path.is_file():
+            return
+        with self.path.open() as f:
+            f.seek(self.offset)
+            lines = f.read().splitlines()
+        for line in reversed(lines):
+            try:
+                rec = json.loads(line)
+            except ValueError:  # a line still being written
+                continue
+            if rec.get("kind") == "step":
+                self.progress.update(self.task, step=f"step {rec['step']} ep {rec['epoch']} loss {rec['loss']:.4g}")
+                break
+
+
 def _train(
     cfg: TrainConfig,
-    dag: dict[str, Any],
-    subject: str,
+    shards_dir: Path,
+    subject_id: str,
+    run_dir: Path,
     preset: str,
     config: Path | None,
     epochs: int | None,
     device: str,
     resume: bool,
     ablation: str | None,
-    run_dir: Path | None,
     dry_run: bool,
     seed: int,
     amp: bool | None,
-    cache: Any,
     console: Any | None,
 ) -> TrainResult | dict[str, dict[str, int]]:
-    shards_dir = Path(dag["results"]["shards"].artifact.path)
-    subject_id = str(getattr(dag.get("subject"), "id", subject))
-    if run_dir is None:
-        if cache is None:
-            raise FreeclothError("train: no --run-dir and no cache to put the run in")
-        run_dir = Path(cache.root) / "runs" / f"{subject_id}-{cfg.run_name}"
-    run_dir = Path(run_dir)
     ckpt_path = run_dir / CHECKPOINT
     if resume:
         if not ckpt_path.is_file():

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from conftest import make_cache
 from pydantic import BaseModel
@@ -127,3 +128,53 @@ def test_retry_then_one_line_failure_and_the_other_subjects_finish(ray_executor,
     assert sorted(p.name for p in (cache.root / "refs").iterdir()) == ["flaky", "good"]
     assert list((cache.root / "tmp").iterdir()) == []
     assert len(list((cache.root / "artifacts" / "m").iterdir())) == 2
+
+
+# ------------------------------------------------------------------------------------------ training as a Ray task
+def _boom() -> None:
+    raise RuntimeError("out of memory on the node")
+
+
+def test_train_as_a_ray_task_matches_a_local_run(
+    ray_executor, tmp_path, tmp_path_factory, body_model, monkeypatch
+) -> None:
+    """`freecloth train --executor ray`: the run trains in a Ray worker, writes the same run directory, and its
+    losses equal a local run's (same seed, same threads); a user error comes back as it is, a crashing task as one
+    line naming subject and stage."""
+    from test_freecloth_model import session_synthetic_shards
+    from test_train import _Cache, _fake_dag
+
+    from commands.train import train_command
+    from model.train.checkpoints import CHECKPOINT
+    from pipeline.engine.executors import TaskFailed
+    from pipeline.errors import FreeclothError
+
+    shards = session_synthetic_shards(tmp_path_factory, body_model)
+    conf = tmp_path / "over.yaml"
+    conf.write_text("epochs: 1\nbatch_size: 3\nlog_every: 1\n")
+    kw: dict[str, Any] = {"preset": "tiny", "config": conf, "device": "cpu", "run_dag": _fake_dag(shards)}
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)  # the Ray task's threads: its 2 CPUs
+        local = train_command(subject="subj", cache=_Cache(tmp_path / "local"), **kw)
+    finally:
+        torch.set_num_threads(threads)
+    import commands.train
+
+    def not_here(*args: Any) -> None:
+        raise AssertionError("trained in the driver, not in a Ray worker")
+
+    monkeypatch.setattr(commands.train, "_train", not_here)  # this process only: the worker imports its own
+    remote = train_command(subject="subj", cache=_Cache(tmp_path / "ray"), executor=ray_executor, cpus=2, **kw)
+    run = tmp_path / "ray" / "runs" / "subj-tiny"
+    assert getattr(remote, "run_dir", None) == run
+    assert (run / CHECKPOINT).is_file() and (run / "metrics.jsonl").is_file()
+    assert len(remote.losses) == len(local.losses) == 2
+    np.testing.assert_allclose(remote.losses, local.losses, rtol=1e-5)
+
+    with pytest.raises(FreeclothError, match="holds a trained run"):  # raised in the task, re-raised here as it is
+        train_command(subject="subj", cache=_Cache(tmp_path / "ray"), executor=ray_executor, **kw)
+    with pytest.raises(TaskFailed) as e:
+        ray_executor.call(_boom, resources={"num_cpus": 1.0}, where="subject subj, train")
+    assert str(e.value) == "subject subj, train: RuntimeError: out of memory on the node (1 try)"

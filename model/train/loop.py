@@ -77,6 +77,12 @@ class TrainResult:
     losses: list[float] = field(default_factory=list)
     epoch_losses: list[float] = field(default_factory=list)
     seconds: float = 0.0
+    epochs: int = 0  # the run's configured epochs
+
+    def summary(self) -> str:
+        """The line `freecloth train` ends with."""
+        final = f"{self.losses[-1]:.4e}" if self.losses else "n/a"
+        return f"trained to step {self.step} (epoch {self.epoch}/{self.epochs}), last loss {final}; {self.checkpoint}"
 
 
 def _format_terms(terms: Mapping[str, float]) -> str:
@@ -498,12 +504,10 @@ def train(
                 break
         if pos.step != pos.last_saved or not run.ckpt_path.is_file():
             _save(run, pos, pos.epoch, pos.batch_pos, epoch_order(run.n_frames, cfg.seed, pos.epoch))
-    result.step, result.epoch = pos.step, pos.epoch
+    result.step, result.epoch, result.epochs = pos.step, pos.epoch, cfg.epochs
     result.seconds = time.perf_counter() - t_start
     if console is not None:
-        final = f"{result.losses[-1]:.4e}" if result.losses else "n/a"
-        where = f"step {pos.step} (epoch {pos.epoch}/{cfg.epochs})"
-        console.print(f"trained to {where}, last loss {final}; {run.ckpt_path}")
+        console.print(result.summary())
     return result
 
 

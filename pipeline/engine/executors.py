@@ -11,8 +11,9 @@ the stage and the frame. A `FreeclothError` (bad user input: deterministic) is n
 whose worker died (OOM, a lost node).
 
 Ray resources per task: one CPU for every stage and per-frame task (simulation, ray casting); a stage in
-`GPU_STAGES` (the SAM encoder of `segment`) also asks for one GPU when the cluster has one. Training is not a Ray
-task: it runs under torchrun (`model.train.distributed`).
+`GPU_STAGES` (the SAM encoder of `segment`) also asks for one GPU when the cluster has one. `freecloth train
+--executor ray` runs the training as one task (`RayExecutor.call`) with `train_resources`: its CPUs, plus one GPU when
+the cluster has one and the device is not "cpu"; several GPUs for one run: torchrun (`model.train.distributed`).
 """
 
 from __future__ import annotations
@@ -182,6 +183,14 @@ def _ray_item(token: str, init: list[Any] | None, fn: Callable[[Any], Any], item
         return _UserError(e)
 
 
+def _ray_call(fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+    """One whole job as a task (`RayExecutor.call`)."""
+    try:
+        return fn(*args, **kwargs)
+    except FreeclothError as e:
+        return _UserError(e)
+
+
 def _ray_stage(ctx: StageContext) -> Any:
     """One stage task. Every attempt starts from an empty output directory (a retry never sees a failed attempt's
     files)."""
@@ -256,7 +265,7 @@ def _remote(name: str) -> Any:
     import ray
 
     if name not in _REMOTE:
-        _REMOTE[name] = ray.remote({"item": _ray_item, "stage": _ray_stage}[name])
+        _REMOTE[name] = ray.remote({"item": _ray_item, "stage": _ray_stage, "call": _ray_call}[name])
     return _REMOTE[name]
 
 
@@ -288,6 +297,9 @@ class RayExecutor:
             kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             if self.address is None:
                 kw["num_cpus"] = self.num_cpus
+                # Ray runs its workers at niceness 15 by default: on a busy machine a local Ray's tasks (and a
+                # training task: 4x slower beside one other job, measured) would yield to everything else
+                kw["_system_config"] = {"worker_niceness": 0}
                 if self.object_store_mb:
                     kw["object_store_memory"] = self.object_store_mb * 1024 * 1024
             try:
@@ -333,6 +345,33 @@ class RayExecutor:
         if self._gpus and stage in GPU_STAGES and GPU_STAGES[stage](params):
             res["num_gpus"] = 1.0
         return res
+
+    def train_resources(self, device: str, cpus: int) -> dict[str, float]:
+        """Ray resources of a training task: `cpus` CPUs (Ray sets the task's thread count from them), plus one GPU
+        when the cluster has one and `device` is not "cpu"."""
+        if self._gpus is None:
+            self.start()
+        res = {"num_cpus": float(max(1, cpus))}
+        if self._gpus and device != "cpu":
+            res["num_gpus"] = 1.0
+        return res
+
+    def call(
+        self,
+        fn: Callable[..., R],
+        *args: Any,
+        resources: dict[str, float],
+        where: str,
+        poll: Callable[[], None] | None = None,
+        **kwargs: Any,
+    ) -> R:
+        """fn(*args, **kwargs) as one Ray task with `resources`; `poll` runs every 0.5 s while it does. Not retried
+        (a training run resumes from its checkpoint instead); a failure is one `TaskFailed` line naming `where`."""
+        self.start()
+        task = _remote("call").options(**resources, max_retries=0, retry_exceptions=False)
+        ref = task.remote(fn, args, kwargs)
+        (value,) = self._gather([ref], None, where, None, stage_level=True, poll=poll, tries=1)
+        return value
 
     def run_stage(self, ctx: StageContext) -> dict[str, Any] | None:
         import ray
@@ -381,8 +420,10 @@ class RayExecutor:
         advance: Callable[[], None] | None,
         stage_level: bool = False,
         poll: Callable[[], None] | None = None,
+        tries: int | None = None,
     ) -> list[Any]:
-        """Results of `refs` in order; the first failure cancels the rest and raises one `TaskFailed` line."""
+        """Results of `refs` in order; the first failure cancels the rest and raises one `TaskFailed` line (saying
+        `tries`, default retries + 1)."""
         import ray
         from ray.exceptions import RayError, RayTaskError
 
@@ -403,9 +444,9 @@ class RayExecutor:
                         cause = e.cause if getattr(e, "cause", None) is not None else e
                         if isinstance(cause, TaskFailed):  # a stage task whose per-frame task failed: already named
                             raise TaskFailed(str(cause)) from None
-                        raise self._failed(where, label, one_line(cause)) from None
+                        raise self._failed(where, label, one_line(cause), tries) from None
                     except RayError as e:  # the worker died, a node was lost, ...
-                        raise self._failed(where, label, f"{type(e).__name__} (worker lost)") from None
+                        raise self._failed(where, label, f"{type(e).__name__} (worker lost)", tries) from None
                     if isinstance(value, _UserError):
                         raise value.error
                     out[i] = value
@@ -418,10 +459,11 @@ class RayExecutor:
             raise
         return out
 
-    def _failed(self, where: str, label: str, err: str) -> TaskFailed:
+    def _failed(self, where: str, label: str, err: str, tries: int | None = None) -> TaskFailed:
+        n = self.retries + 1 if tries is None else tries
         if not label:
-            return TaskFailed(f"{where}: {err} ({self.retries + 1} tries)")
-        return _failed(where, label, err, self.retries + 1)
+            return TaskFailed(f"{where}: {err} ({n} {'try' if n == 1 else 'tries'})")
+        return _failed(where, label, err, n)
 
 
 def make_executor(
