@@ -248,8 +248,9 @@ STAGES = (
         "shards",
         # 5: Parquet page checksums + per-row-group column CRCs (shard schema 2); 6: the condition sample-set pool
         # (leg_pool_face / leg_pool_bary) in subject.npz and the garment type in subject.json (issue 11); 7: shard
-        # schema 3, vectors as flat float32 component columns (issue 11: faster to decode than fixed-size lists)
-        "7",
+        # schema 3, vectors as flat float32 component columns (issue 11: faster to decode than fixed-size lists);
+        # 8: scan floats uncompressed (0.17 ms less per 40k-point frame read, +7 % on disk)
+        "8",
         ("body", "frames", "cutmap"),
         _shard_params,
         "pipeline.stages.shards:run_shards",

@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # these means a stage's params or version changed: bump deliberately and update them together.
 # shards: v5 (Parquet page checksums + column CRCs), then v6 (issue 11: the condition sample-set pool in subject.npz
 # and the garment type, now also a shards param, in subject.json), then v7 (issue 11: shard schema 3, flat float32
-# component columns for the loader's decode speed). segment: v2 (issue 12: welded scans' garment rim at half its
+# component columns for the loader's decode speed), then v8 (issue 11: scan floats uncompressed).
+# segment: v2 (issue 12: welded scans' garment rim at half its
 # step; exact demo masks unchanged), so cutmap and shards keys follow; body … render unchanged.
 DEMO_KEYS = {
     "demo-skirt": {
@@ -29,7 +30,7 @@ DEMO_KEYS = {
         "render": "fbf13a98b99298012f6837f1628cae40d09baaa6195d528cfd41aa55ac9936a7",
         "segment": "092996bebd6068c1be8a601548c26209219414c8c881a13e002ab5eacc082325",
         "cutmap": "0f0f8205b4b8b82a41a8393b66acf730cad84b075ead2cd8c9af1cd4876b9055",
-        "shards": "a1116701df2bd04fabfe77f6cefb444e43b53046e5b701e0cb94327da702cad6",
+        "shards": "63a1b81c8f0619ac831c6862c3ee8da10a8762ee999becb3b34cf1e7a54dfb3d",
     },
     "demo-dress": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
@@ -37,7 +38,7 @@ DEMO_KEYS = {
         "render": "801472c8962eca6ca4ddc641acb915a49c568b296bba52c51671e2287a57dda9",
         "segment": "77d50632815a938405795ed43bdf67d2395de79c63e8aab5ef1247e25d219f24",
         "cutmap": "68125b379c1dce919f0378fc77e91d76105874808bb6e3ae64f5f25023b0e942",
-        "shards": "15e46a2cfc3a748637411e9c5f62f8fae7d702e2f77aa342454a80fc78382c7c",
+        "shards": "27c72b9308d5409efa1585bff0298259b72c7a4e929f5e0c5c251eeca96a13da",
     },
     "demo-longdress": {
         "body": "19bf3e215ae035de037b3a0699ca301335447a748212022fc94dbe0b914c784d",
@@ -45,7 +46,7 @@ DEMO_KEYS = {
         "render": "7f5cff10d26f815cc5aad6f0bca1441d1dd7cc5223e91ba294eced1d3d46a9d4",
         "segment": "e0471cfbd12a1169ba0228cbf0716f5c4b96296372cde2d0ea303eaed989d533",
         "cutmap": "ffbf511a2bd4278f9c9e863d4b067a0e2dd52043d88b4cb7b0dc4952a4cafa51",
-        "shards": "18543f630bd3868f1576ebe37e71b8f1cba421cf570aabde4b337a5d7a8e47ec",
+        "shards": "728627dc4776dea56a1778e2cd3895b6e195810ad53bdb7631ba8958fc61e8de",
     },
 }
 

@@ -75,8 +75,10 @@ def test_layout_one_frame_per_row_group(shard_root: Path) -> None:
     col = f.metadata.row_group(0).column(1)
     assert col.path_in_schema == "xyz_0" and f.metadata.schema.column(1).max_definition_level == 0
     assert "BYTE_STREAM_SPLIT" in str(col.encodings) and col.compression == "ZSTD"
-    scan = pq.ParquetFile(shard_root / "train" / "scan-000.parquet").metadata.row_group(0).column(1)
-    assert scan.path_in_schema == "xyz_0" and scan.compression == "LZ4"
+    scan = pq.ParquetFile(shard_root / "train" / "scan-000.parquet").metadata.row_group(0)
+    xyz, label = scan.column(1), scan.column(scan.num_columns - 1)
+    assert xyz.path_in_schema == "xyz_0" and xyz.compression == "UNCOMPRESSED" and "PLAIN" in str(xyz.encodings)
+    assert label.path_in_schema == "label" and label.compression == "LZ4"
     # transform_{4r + c} is row r, column c of the 3 x 4 transform
     t = f.read_row_group(1, columns=["transform_3", "transform_11"])
     want = fake_frame(11)["body_transform"]

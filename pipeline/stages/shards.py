@@ -16,8 +16,8 @@ Layout of the artifact (per split ``train``/``test``)::
 Each vector is stored as flat non-null float32 columns, one per component (``xyz_0, xyz_1, xyz_2``; ``transform_0``
 … ``transform_11``, row-major 3 x 4: shard schema 3, ``shards_format``), which pyarrow decodes faster than the
 fixed-size lists of schema 2 (benchmarks/loader.py). Row group ``g`` of ``body-<k>``, ``verts-<k>`` and ``scan-<k>``
-hold the same frame. Float columns are lz4 (body: zstd) with byte-stream split. Any Parquet reader (pyarrow, DuckDB,
-Polars) reads them with no freecloth code.
+hold the same frame. Scan floats are plain and uncompressed; vertex floats lz4, body floats zstd, both with
+byte-stream split. Any Parquet reader (pyarrow, DuckDB, Polars) reads them with no freecloth code.
 
 Integrity: page checksums (written) and per-row-group column CRCs (verified on every read), ``shards_format``.
 """
@@ -50,11 +50,13 @@ from pipeline.stages.shards_format import (
     values_crc32,
 )
 
-# Scan floats barely compress (0.86 vs 0.96 MB/frame with zstd) but zstd costs ~1.6x the decode time of lz4 on
-# them. The vertex table, read every step on the ReSynth path, is ~10 % larger with lz4 (byte-stream split) than with
-# zstd and decodes faster (benchmarks/loader.py: "shard read" of the ReSynth path); the body table, which training
-# does not read, keeps zstd.
-CODECS = {"body": "zstd", "verts": "lz4", "scan": "lz4"}
+# Scan floats barely compress: lz4 with byte-stream split saved 7 % on a 40k-point frame (0.97 -> 0.91 MB) and its
+# decode cost 0.17 ms of a 1.0 ms read (zstd: 0.86 MB, slower still); training reads the scan every step, so its
+# floats are stored plain and uncompressed. The vertex table (read every step on the ReSynth path) compresses 2.7x
+# with lz4 + byte-stream split (0.30 vs 0.80 MB per anny frame) for 0.3 ms of decode: it keeps them. The body table,
+# which training does not read, keeps zstd.
+CODECS = {"body": "zstd", "verts": "lz4", "scan": "lz4"}  # frame / label columns and compressed floats
+RAW_FLOATS = {"scan"}
 
 
 def _fsl(a: np.ndarray, width: int) -> pa.FixedSizeListArray:
@@ -95,10 +97,13 @@ def writer(path: Path, table: str, subject: str) -> pq.ParquetWriter:
     return pq.ParquetWriter(
         path,
         table_schema(table, subject),
-        compression=CODECS[table],
+        compression={
+            name: "none" if table in RAW_FLOATS and name in leaves else CODECS[table]
+            for name in table_schema(table, subject).names
+        },
         compression_level=3 if CODECS[table] == "zstd" else None,
         use_dictionary=["frame", "gt_label", "label"],
-        column_encoding={leaf: "BYTE_STREAM_SPLIT" for leaf in leaves},
+        column_encoding={leaf: "PLAIN" if table in RAW_FLOATS else "BYTE_STREAM_SPLIT" for leaf in leaves},
         write_statistics=["frame"],
         write_page_index=False,
         write_page_checksum=True,
