@@ -97,9 +97,31 @@ def test_ray_task_resources_and_a_missing_ray(monkeypatch) -> None:
     ex._gpus = 2.0
     assert ex.resources("segment", sam) == {"num_cpus": 1.0, "num_gpus": 1.0}  # the SAM encoder
     assert ex.resources("segment", geometric) == ex.resources("frames", sam) == {"num_cpus": 1.0}
+    assert ex.train_resources("auto", 3) == {"num_cpus": 3.0, "num_gpus": 1.0}  # training asks for a GPU too
+    assert ex.train_resources("cpu", 3) == {"num_cpus": 3.0}
+    ex._gpus = 0.0
+    assert ex.train_resources("auto", 0) == {"num_cpus": 1.0}
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(FreeclothError, match=r"Ray is not installed \(pip install 'freecloth\[ray\]'\)"):
         RayExecutor().start()
+
+
+def test_an_unreachable_ray_address_is_one_line_at_once() -> None:
+    """Ray retries an address nobody listens on for minutes; freecloth says so in one line within seconds."""
+    import socket
+
+    pytest.importorskip("ray", reason="Ray is not installed")
+    from pipeline.engine.executors import RayExecutor
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens on it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        t0 = time.monotonic()
+        with pytest.raises(FreeclothError) as e:
+            RayExecutor(address=address).start()
+        assert str(e.value) == f"--ray-address {address}: cannot connect (Connection refused)"
+        assert time.monotonic() - t0 < 10
 
 
 # ------------------------------------------------------------------------ local executor: subjects side by side

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import shutil
+import socket
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -269,6 +270,20 @@ def _remote(name: str) -> Any:
     return _REMOTE[name]
 
 
+def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """A `host:port` (or `ray://host:port`) address must accept a TCP connection within `timeout_s`: Ray itself
+    retries an unreachable one for minutes with log lines, not one error."""
+    if not address or address in ("auto", "local"):
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return  # not host:port; Ray reports it
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise FreeclothError(f"--ray-address {address}: cannot connect ({e.strerror or type(e).__name__})") from None
+
+
 @dataclass
 class RayExecutor:
     """Stages and per-frame work as Ray tasks. `address`: a running cluster ('auto', 'ray://host:10001', ...) or
@@ -302,6 +317,7 @@ class RayExecutor:
                 kw["_system_config"] = {"worker_niceness": 0}
                 if self.object_store_mb:
                     kw["object_store_memory"] = self.object_store_mb * 1024 * 1024
+            _check_reachable(self.address)
             try:
                 ray.init(address=self.address or "local", **kw)  # "local": never attach to someone's cluster
             except (ConnectionError, RuntimeError, ValueError) as e:
