@@ -110,16 +110,19 @@ def test_an_unreachable_ray_address_is_one_line_at_once() -> None:
     """Ray retries an address nobody listens on for minutes; freecloth says so in one line within seconds."""
     import socket
 
-    pytest.importorskip("ray", reason="Ray is not installed")
-    from pipeline.engine.executors import RayExecutor
+    from pipeline.engine.executors import _check_reachable  # what RayExecutor.start runs before ray.init
 
     with socket.socket() as s:  # a port that was free a moment ago: nothing listens on it
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+        for address in ("auto", None, f"127.0.0.1:{s.getsockname()[1]}"):  # left to Ray / reachable: no error
+            if address and ":" in address:
+                s.listen()
+            _check_reachable(address)
     for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
         t0 = time.monotonic()
         with pytest.raises(FreeclothError) as e:
-            RayExecutor(address=address).start()
+            _check_reachable(address)
         assert str(e.value) == f"--ray-address {address}: cannot connect (Connection refused)"
         assert time.monotonic() - t0 < 10
 
