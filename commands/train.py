@@ -163,16 +163,23 @@ def train_command(
         args = (cfg, shards_dir, subject_id, Path(run_dir), preset, config, epochs, device, resume, ablation, dry_run,
                 seed, amp)  # fmt: skip
         if on_ray and not dry_run:
-            return _train_on_ray(executor, args, cpus, console)
+            return _train_on_ray(executor, cfg, subject_id, Path(run_dir), args, cpus, console)
         return _train(*args, console if world.main else None)
     finally:
         if world.size > 1:
             distributed.shutdown()
 
 
-def _train_on_ray(executor: Any, args: tuple[Any, ...], cpus: int, console: Any | None) -> TrainResult:
-    """`_train` as one Ray task; the driver's bar follows the run's metrics.jsonl (on the shared filesystem)."""
-    cfg, subject_id, run_dir = args[0], args[2], args[3]
+def _train_on_ray(
+    executor: Any,
+    cfg: TrainConfig,
+    subject_id: str,
+    run_dir: Path,
+    args: tuple[Any, ...],
+    cpus: int,
+    console: Any | None,
+) -> TrainResult:
+    """`_train(*args)` as one Ray task; the driver's bar follows the run's metrics.jsonl (on the shared filesystem)."""
     res = executor.train_resources(cfg.device, cpus)
     what = f"{res['num_cpus']:g} CPU" + (", 1 GPU" if "num_gpus" in res else "")
     follow = _MetricsFollower(run_dir / "metrics.jsonl", f"train {subject_id} on Ray ({what})", console)
@@ -200,7 +207,7 @@ class _MetricsFollower:
     def __init__(self, path: Path, title: str, console: Any | None) -> None:
         from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-        self.path, self.offset = path, path.stat().st_size if path.is_file() else 0  # a resumed run's old lines
+        self.path, self.offset = path, path.stat().st_size if path.is_file() else 0  # past a resumed run's lines
         self.progress = Progress(
             SpinnerColumn(), TextColumn(title), TextColumn("{task.fields[step]}"), TimeElapsedColumn(),
             console=console, disable=console is None, transient=True,
@@ -219,13 +226,15 @@ class _MetricsFollower:
 
         if not self.path.is_file():
             return
-        with self.path.open() as f:
+        with self.path.open("rb") as f:  # only what was appended since the last poll, up to its last whole line
             f.seek(self.offset)
-            lines = f.read().splitlines()
-        for line in reversed(lines):
+            new = f.read()
+        done = new.rfind(b"\n") + 1
+        self.offset += done
+        for line in reversed(new[:done].splitlines()):
             try:
                 rec = json.loads(line)
-            except ValueError:  # a line still being written
+            except ValueError:  # not ours to judge: the bar skips it
                 continue
             if rec.get("kind") == "step":
                 self.progress.update(self.task, step=f"step {rec['step']} ep {rec['epoch']} loss {rec['loss']:.4g}")

@@ -283,3 +283,25 @@ def test_config_precedence(tmp_path: Path) -> None:
     assert (cfg.seed, cfg.epochs) == (2, 3)
     assert make_config("paper").epochs == 1000 and make_config("paper").batch_size == 8
     assert make_config("tiny", ablation="deform-only").run_name == "tiny-deform-only"
+
+
+def test_ray_progress_follows_only_new_whole_lines_of_metrics(tmp_path: Path) -> None:
+    """The `--executor ray` driver's bar: starts past a resumed run's lines, reads each poll only what was appended,
+    and leaves a half-written line for the next poll."""
+    from commands.train import _MetricsFollower
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(json.dumps({"kind": "step", "step": 9, "epoch": 0, "loss": 9.0}) + "\n")
+    follow = _MetricsFollower(path, "train", None)
+    step = lambda: follow.progress.tasks[0].fields["step"]  # noqa: E731
+    follow()
+    assert step() == "starting"  # the old run's line is not this run's progress
+    line = json.dumps({"kind": "step", "step": 10, "epoch": 1, "loss": 2.5})
+    with path.open("a") as f:
+        f.write(json.dumps({"kind": "epoch", "step": 10}) + "\n" + line[:12])
+    follow()
+    assert step() == "starting" and follow.offset == path.stat().st_size - 12
+    with path.open("a") as f:
+        f.write(line[12:] + "\n")
+    follow()
+    assert step() == "step 10 ep 1 loss 2.5" and follow.offset == path.stat().st_size

@@ -80,7 +80,9 @@ def _label(labels: Sequence[str] | None, i: int) -> str:
 
 
 def _failed(where: str, label: str, err: str, tries: int) -> TaskFailed:
-    return TaskFailed(f"{where}, {label}: {err} ({tries} {'try' if tries == 1 else 'tries'})")
+    """'subject S, stage X[, frame N]: <error> (k tries)'; no `label` for a whole stage or job."""
+    head = f"{where}, {label}" if label else where
+    return TaskFailed(f"{head}: {err} ({tries} {'try' if tries == 1 else 'tries'})")
 
 
 # ---------------------------------------------------------------------------------------------------- local pool
@@ -443,6 +445,7 @@ class RayExecutor:
         import ray
         from ray.exceptions import RayError, RayTaskError
 
+        n_tries = self.retries + 1 if tries is None else tries
         index = {r: i for i, r in enumerate(refs)}
         out: list[Any] = [None] * len(refs)
         pending = list(refs)
@@ -460,9 +463,9 @@ class RayExecutor:
                         cause = e.cause if getattr(e, "cause", None) is not None else e
                         if isinstance(cause, TaskFailed):  # a stage task whose per-frame task failed: already named
                             raise TaskFailed(str(cause)) from None
-                        raise self._failed(where, label, one_line(cause), tries) from None
+                        raise _failed(where, label, one_line(cause), n_tries) from None
                     except RayError as e:  # the worker died, a node was lost, ...
-                        raise self._failed(where, label, f"{type(e).__name__} (worker lost)", tries) from None
+                        raise _failed(where, label, f"{type(e).__name__} (worker lost)", n_tries) from None
                     if isinstance(value, _UserError):
                         raise value.error
                     out[i] = value
@@ -474,12 +477,6 @@ class RayExecutor:
                     ray.cancel(r, recursive=True)
             raise
         return out
-
-    def _failed(self, where: str, label: str, err: str, tries: int | None = None) -> TaskFailed:
-        n = self.retries + 1 if tries is None else tries
-        if not label:
-            return TaskFailed(f"{where}: {err} ({n} {'try' if n == 1 else 'tries'})")
-        return _failed(where, label, err, n)
 
 
 def make_executor(

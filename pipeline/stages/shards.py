@@ -94,12 +94,12 @@ def frame_tables(frame: int, values: Mapping[str, Mapping[str, np.ndarray]], sub
 
 def writer(path: Path, table: str, subject: str) -> pq.ParquetWriter:
     leaves = [leaf for c in CHECKED_COLUMNS[table] if c in WIDTHS for leaf in leaf_names(c)]
+    schema = table_schema(table, subject)
     return pq.ParquetWriter(
         path,
-        table_schema(table, subject),
+        schema,
         compression={
-            name: "none" if table in RAW_FLOATS and name in leaves else CODECS[table]
-            for name in table_schema(table, subject).names
+            name: "none" if table in RAW_FLOATS and name in leaves else CODECS[table] for name in schema.names
         },
         compression_level=3 if CODECS[table] == "zstd" else None,
         use_dictionary=["frame", "gt_label", "label"],
