@@ -1,30 +1,44 @@
-"""The fidelity experiment: hybrid FreeCloth vs deform-only (the paper's Ours*), or any variants, over seeds.
+"""The fidelity experiment: hybrid FreeCloth vs deform-only (the paper's Ours*), or any variants, over seeds, as
+learning curves.
 
-For each subject (default demo-longdress and demo-skirt): build the shards if missing (the preprocessing DAG, cached),
-train every variant of the config (``benchmarks/fidelity.yaml``: `hybrid` and `deform-only`, the same tiny-width
-config and the same number of steps; N_g by garment: 32,768 for the long dress, 16,384 for the skirt) once per seed,
-evaluate each on the test split under both protocols (`model.eval.protocols`: official and paper; normal-map MSE and
-FID of point renders, CD / NML on FPS-reduced predictions, the loose region), and print / write per metric the mean ±
-standard deviation over the seeds (sample std, n − 1), the difference to the first variant and Welch's t; a difference
-"exceeds the seed spread" when |t| exceeds the two-sided 5 % Student t of n_a + n_b − 2 degrees of freedom (2.78 for
-3 + 3 seeds). Runs that
-already hold a finished checkpoint of the same config are reused (`--fresh` retrains). The machine's load average
-(os.getloadavg, as `uptime` prints it) is recorded at the start and the end.
+For each subject (the config's; `benchmarks/fidelity.yaml`: sim-longdress first, then sim-skirt, demo-longdress):
+build the shards if missing (the preprocessing DAG, cached), train every variant once per seed at the config's batch
+(8, the official and the paper's: the generator's part encoder batch-normalises its pooled code over the items of a
+batch, `model.eval.batchstats`), and evaluate each run on the test split at every step of the config's `curve`
+(training resumes exactly from one curve point to the next). Per subject, metric and curve step it prints the mean ±
+sample std (n − 1) over the seeds, the difference to the first variant and Welch's t ("exceeds the seed spread" when
+|t| exceeds the two-sided 5 % Student t of n_a + n_b − 2 dof: 2.78 for 3 + 3 seeds), and draws `<subject>.png`: CD,
+normal-map MSE, NML and FID (official protocol) against the steps, mean ± std band per variant.
+
+Converged (printed per subject, variant and metric): the seed-mean of the metric changed by less than `tolerance`
+(default 2 %) of its final value over the last `window` (default 25 %) of the run's steps, i.e. between the last
+curve step S and the last curve step ≤ (1 − window)·S. Train vs eval mode: for every run with a generator, the
+trained weights predict two batches of its own training frames in train mode (batch statistics) and in eval mode
+(running statistics), and both Chamfer distances are printed; they agree when the batch suits the layer.
+
+Resumable over several sittings: a run directory holding a checkpoint of the same config on the same shards
+continues from its step; an evaluation already written at a curve step (same config, same eval settings) is read
+back, not redone (`--fresh` retrains). Each run's training CPU seconds are summed over sittings (`budget.json`);
+the total CPU time is printed. The machine's load average is recorded at the start and the end.
 
 The paper's claim (Tab. supp. "Effects of the Hybrid Paradigm"): hybrid better on loose garments (ReSynth: FID 37.75 vs
-56.23, MSE 2.61 vs 2.73 × 1e-2). This script reports whatever direction this budget gives. Other variant sets (e.g.
-the flip or the condition sampling options) use the same script with another config (``benchmarks/options.yaml``).
+56.23, MSE 2.61 vs 2.73 × 1e-2; deform-only better on MSE for 2 of 5 subjects); Chamfer penalises dense generation.
+This script reports whatever direction the curves give. Other variant sets (the N_g ablation:
+``benchmarks/fidelity_ng.yaml``; the options: ``benchmarks/options.yaml``) use the same script with another config.
 
 Run:   .venv/bin/python benchmarks/fidelity.py [--config benchmarks/fidelity.yaml] [--subjects S ...] [--seeds 0 1 2]
-                                                [--steps N] [--frames N] [--out DIR] [--threads 1] [--fresh]
+                                                [--curve 30 75 150 ...] [--frames N] [--out DIR] [--threads 1]
+                                                [--fresh]
   or:  make fidelity
-Writes <out>/fidelity.md and <out>/fidelity.json (default <cache>/runs/<config name>; cache = $FREECLOTH_CACHE or
-~/.cache/freecloth), each run's eval-test/ directory (metrics, pictures, PLYs).
+Writes <out>/fidelity.md, <out>/fidelity.json and <out>/<subject>.png (default <cache>/runs/<config name>; cache =
+$FREECLOTH_CACHE or ~/.cache/freecloth), each run's eval-test-step<N>/ directories (metrics, pictures).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import math
 import os
 import shutil
@@ -36,10 +50,14 @@ from typing import Any
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from curves import curve_png
+
+from model.eval.batchstats import train_eval_gap
 from model.eval.protocol import evaluate_run
 from model.eval.report import protocol_names, summary
 from model.train.checkpoints import CHECKPOINT, load_checkpoint
-from model.train.config import TrainConfig, load_config_file
+from model.train.config import RESUME_MUTABLE, TrainConfig, load_config_file
 from model.train.loop import train
 from pipeline.engine.io import atomic_write_text, read_json, write_json
 from pipeline.errors import FreeclothError
@@ -78,26 +96,81 @@ def run_config(spec: dict[str, Any], subject: str, variant: str, seed: int) -> T
     return cfg.with_overrides({"seed": seed}, source="--seeds")
 
 
-def ensure_trained(
-    cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, steps: int | None, fresh: bool
-) -> dict[str, Any]:
-    """Train unless `run_dir` holds a finished checkpoint of exactly `cfg` (at `steps` when given) trained on these
-    very `shards` (another shards key — new data, a new cut map or shard format — retrains); returns
-    {"seconds", "step", "reused"}."""
+def same_config(stored: dict[str, Any], cfg: TrainConfig) -> bool:
+    """A stored run config equals `cfg` in everything a resume may not change (`RESUME_MUTABLE` aside)."""
+    a = TrainConfig.model_validate(stored).model_dump(mode="json")
+    b = cfg.model_dump(mode="json")
+    return {k: v for k, v in a.items() if k not in RESUME_MUTABLE} == {
+        k: v for k, v in b.items() if k not in RESUME_MUTABLE
+    }
+
+
+def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: int, fresh: bool) -> dict[str, Any]:
+    """Bring `run_dir` to global step `step`: reuse a checkpoint of the same config on these very `shards` (another
+    shards key — new data, a new cut map or shard format — retrains) at that step, resume one that stopped earlier,
+    else train from scratch. The run's CPU and wall seconds are summed over sittings in ``budget.json``. Returns
+    {"step", "reused", "cpu_s", "wall_s"} (the seconds of this call)."""
     ckpt = run_dir / CHECKPOINT
+    resume = False
     if ckpt.is_file() and not fresh:
         stored = load_checkpoint(ckpt)
-        done = int(stored["step"]) >= steps if steps else int(stored["epoch"]) >= cfg.epochs
         meta = run_dir / "config.json"
         same_data = meta.is_file() and Path(read_json(meta).get("shards", "")) == shards
-        if TrainConfig.model_validate(stored["config"]) == cfg and done and same_data:
-            return {"seconds": None, "step": int(stored["step"]), "reused": True}
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
+        if same_data and same_config(stored["config"], cfg):
+            done = int(stored["step"])
+            if done >= step:  # at the step (or past it: the curve point's evaluation was written on the way)
+                return {"step": done, "reused": True, "cpu_s": 0.0, "wall_s": 0.0}
+            resume = True
+    if not resume and run_dir.exists():
+        shutil.rmtree(run_dir)  # the benchmark's own run directory of another config
     from rich.console import Console
 
-    res = train(cfg, shards, run_dir, console=Console(stderr=True), subject=subject, stop_after=steps)
-    return {"seconds": res.seconds, "step": res.step, "reused": False, "last_loss": res.losses[-1]}
+    c0, w0 = time.process_time(), time.perf_counter()
+    res = train(cfg, shards, run_dir, resume=resume, console=Console(stderr=True), subject=subject, stop_after=step)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    budget_path = run_dir / "budget.json"
+    budget = read_json(budget_path) if resume and budget_path.is_file() else {"train_cpu_s": 0.0, "train_wall_s": 0.0}
+    budget = {
+        "train_cpu_s": budget["train_cpu_s"] + cpu,
+        "train_wall_s": budget["train_wall_s"] + wall,
+        "step": res.step,
+    }
+    write_json(budget_path, budget)
+    return {"step": res.step, "reused": False, "cpu_s": cpu, "wall_s": wall, "last_loss": res.losses[-1]}
+
+
+def stamp_of(*parts: Any) -> str:
+    """A short hash of JSON-able parts (what an evaluation was made with)."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def evaluate_at(
+    run_dir: Path, step: int, split: str, frames: Any, ev: dict[str, Any], threads: int, stamp: str
+) -> tuple[dict[str, Any], float]:
+    """The run's evaluation at `step` (``eval-<split>-step<N>/``): read back when its stamp matches, else computed
+    now from the run's checkpoint (which must be at `step`). Returns (metrics, CPU seconds spent now)."""
+    out_dir = run_dir / f"eval-{split}-step{step:06d}"
+    stamp_path = out_dir / "stamp.json"
+    if (out_dir / "metrics.json").is_file() and stamp_path.is_file() and read_json(stamp_path) == {"stamp": stamp}:
+        return read_json(out_dir / "metrics.json"), 0.0
+    at = int(load_checkpoint(run_dir / CHECKPOINT)["step"])
+    if at != step:
+        raise FreeclothError(f"{run_dir}: checkpoint at step {at}, cannot evaluate step {step} (run with --fresh)")
+    c0 = time.process_time()
+    res = evaluate_run(run_dir, split, frames=frames, out_dir=out_dir, threads=threads, **ev)
+    write_json(stamp_path, {"stamp": stamp})
+    return res, time.process_time() - c0
+
+
+def gap_at(run_dir: Path, step: int, stamp: str) -> tuple[dict[str, Any], float]:
+    """`model.eval.batchstats.train_eval_gap` of the run at `step` (cached in the run directory)."""
+    path = run_dir / f"train-eval-step{step:06d}.json"
+    if path.is_file() and read_json(path).get("stamp") == stamp:
+        return read_json(path), 0.0
+    c0 = time.process_time()
+    gap = {**train_eval_gap(run_dir, batches=2), "stamp": stamp}
+    write_json(path, gap)
+    return gap, time.process_time() - c0
 
 
 def log(t0: float, msg: str) -> None:
@@ -177,17 +250,80 @@ def table(agg: list[dict[str, Any]], variants: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+CURVE_METRICS = ("CD (1e-4 m²)", "MSE (1e-2)", "NML (1e-1)", "FID", "CD loose (1e-4 m²)")
+
+
+def converged(curve: list[tuple[int, float | None]], window: float, tolerance: float) -> dict[str, Any]:
+    """The convergence rule on one seed-mean curve [(step, value)] of at least 3 points: relative change of the
+    value between the last curve step S and the last curve step ≤ (1 − window)·S, against `tolerance`."""
+    pts = [(s, v) for s, v in curve if v is not None]
+    if len(pts) < 3:  # two points say nothing of a trend
+        return {"converged": False, "change": None, "from_step": None, "to_step": pts[-1][0] if pts else None}
+    last_s, last_v = pts[-1]
+    ref = [(s, v) for s, v in pts[:-1] if s <= (1 - window) * last_s]
+    if not ref:
+        return {"converged": False, "change": None, "from_step": None, "to_step": last_s}
+    ref_s, ref_v = ref[-1]
+    change = (last_v - ref_v) / abs(last_v) if last_v else math.inf
+    return {"converged": abs(change) < tolerance, "change": change, "from_step": ref_s, "to_step": last_s}
+
+
+def curve_tables(
+    rows: list[dict[str, Any]], variants: list[str], proto: str, rule: dict[str, float]
+) -> tuple[str, dict[str, Any]]:
+    """Markdown per subject: metric × step rows (mean ± std per variant) and the convergence verdicts; plus the data
+    {subject: {metric: {variant: [(step, mean, std)]}}} for the PNGs."""
+    lines: list[str] = []
+    data: dict[str, Any] = {}
+    for subject in dict.fromkeys(r["subject"] for r in rows):
+        mine = [r for r in rows if r["subject"] == subject]
+        steps = sorted({r["step"] for r in mine})
+        data[subject] = {}
+        lines += [f"### {subject} ({proto} protocol)", ""]
+        lines += ["| metric | step | " + " | ".join(variants) + " |", "|---|---:|" + "---:|" * len(variants)]
+        verdicts = []
+        for metric in CURVE_METRICS:
+            per_variant: dict[str, list[tuple[int, float, float | None]]] = {}
+            for v in variants:
+                pts = []
+                for st in steps:
+                    m, sd, _n = spread(
+                        [r["summary"][proto][metric] for r in mine if r["variant"] == v and r["step"] == st]
+                    )
+                    if m is not None:
+                        pts.append((st, m, sd))
+                per_variant[v] = pts
+                c = converged([(st, m) for st, m, _ in pts], rule["window"], rule["tolerance"])
+                ch = "–" if c["change"] is None else f"{100 * c['change']:+.1f} %"
+                verdicts.append(
+                    f"- {v}, {metric}: {'converged' if c['converged'] else 'NOT converged'} ({ch} from step "
+                    f"{c['from_step']} to {c['to_step']})"
+                )
+            if all(not pts for pts in per_variant.values()):
+                continue
+            data[subject][metric] = per_variant
+            digits = 1 if metric == "FID" else 3
+            for st in steps:
+                cells = []
+                for v in variants:
+                    hit = [(m, sd) for s2, m, sd in per_variant[v] if s2 == st]
+                    cells.append(f"{fmt(hit[0][0], digits)} ± {fmt(hit[0][1], digits)}" if hit else "–")
+                lines.append(f"| {metric} | {st} | " + " | ".join(cells) + " |")
+        lines += ["", *verdicts, ""]
+    return "\n".join(lines), data
+
+
 def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, default=HERE / "fidelity.yaml")
     ap.add_argument("--subjects", nargs="+", default=None, help="default: the config's subjects")
     ap.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the config's seeds")
     ap.add_argument("--variants", nargs="+", default=None, help="default: all of the config's, its first is the base")
-    ap.add_argument("--steps", type=int, default=None, help="training steps per run (default: the config's)")
+    ap.add_argument("--curve", nargs="+", type=int, default=None, help="training steps of the evaluations")
     ap.add_argument("--frames", type=int, default=None, help="evaluate only the first N test frames")
     ap.add_argument("--out", type=Path, default=None, help="default <cache>/runs/<config name>")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core machine)")
-    ap.add_argument("--fresh", action="store_true", help="retrain even if a finished run of the same config exists")
+    ap.add_argument("--fresh", action="store_true", help="retrain even if a run of the same config exists")
     return ap.parse_args()
 
 
@@ -201,7 +337,7 @@ def main() -> int:
     if not spec.get("variants"):
         raise FreeclothError(f"{args.config}: variants: at least one variant is required")
     out = (args.out or cache.root / "runs" / args.config.stem).expanduser()
-    subjects = args.subjects or list(spec.get("subjects") or {"demo-longdress": {}, "demo-skirt": {}})
+    subjects = args.subjects or list(spec.get("subjects") or {"sim-longdress": {}})
     seeds = args.seeds if args.seeds is not None else [int(s) for s in spec.get("seeds", [0, 1, 2])]
     variants = args.variants or list(spec["variants"])
     unknown = [v for v in variants if v not in spec["variants"]]
@@ -209,56 +345,99 @@ def main() -> int:
         raise FreeclothError(
             f"--variants: {', '.join(unknown)} not in {args.config} (have {', '.join(spec['variants'])})"
         )
-    steps = args.steps if args.steps is not None else spec.get("steps")
+    curve = sorted(set(args.curve if args.curve is not None else [int(x) for x in spec.get("curve", [])]))
+    if not curve or curve[0] < 1:
+        raise FreeclothError(f"{args.config}: curve: a list of positive training steps is required")
+    rule = {"window": 0.25, "tolerance": 0.02, **(spec.get("convergence") or {})}
     ev = dict(spec.get("eval", {}))
     split = str(ev.pop("split", "test"))
     frames = args.frames if args.frames is not None else ev.pop("frames", None)
     ev.pop("frames", None)
     load_start = os.getloadavg()
     t0 = time.perf_counter()
+    cpu_now = 0.0
     rows: list[dict[str, Any]] = []
+    gaps: list[dict[str, Any]] = []
+    runs: list[dict[str, Any]] = []
     for subject in subjects:
         shards = shards_of(subject, cache)
         for variant in variants:
             for seed in seeds:
                 cfg = run_config(spec, subject, variant, seed)
                 run_dir = out / f"{subject}-{variant}-s{seed}"
-                budget = f"{steps} steps" if steps else f"{cfg.epochs} epochs"
-                log(t0, f"{subject} {variant} seed {seed}: training ({budget})")
-                tr = ensure_trained(cfg, shards, run_dir, subject, steps, args.fresh)
-                log(t0, f"{subject} {variant} seed {seed}: evaluating on '{split}'")
-                res = evaluate_run(run_dir, split, frames=frames, threads=args.threads, **ev)
-                rows.append(
-                    {
-                        "subject": subject,
-                        "variant": variant,
-                        "seed": seed,
-                        "train": tr,
-                        "summary": {p: summary(res, p) for p in protocol_names(res)},
-                        "eval_dir": res["out_dir"],
-                        "eval_s": res["timings"]["total_s"],
-                        "frames": res["frames"],
-                    }
-                )
+                for step in curve:
+                    stamp = stamp_of(cfg.model_dump(mode="json"), str(shards), split, frames, ev, step)
+                    done = (run_dir / f"eval-{split}-step{step:06d}" / "stamp.json").is_file() and read_json(
+                        run_dir / f"eval-{split}-step{step:06d}" / "stamp.json"
+                    ) == {"stamp": stamp}
+                    if not done:
+                        log(t0, f"{subject} {variant} seed {seed}: training to step {step} (batch {cfg.batch_size})")
+                        tr = train_to(cfg, shards, run_dir, subject, step, args.fresh and step == curve[0])
+                        cpu_now += tr["cpu_s"]
+                        log(t0, f"{subject} {variant} seed {seed}: evaluating step {step} on '{split}'")
+                    res, cpu = evaluate_at(run_dir, step, split, frames, ev, args.threads, stamp)
+                    cpu_now += cpu
+                    rows.append(
+                        {
+                            "subject": subject,
+                            "variant": variant,
+                            "seed": seed,
+                            "step": step,
+                            "summary": {p: summary(res, p) for p in protocol_names(res)},
+                            "frames": res["frames"],
+                        }
+                    )
+                if not cfg.deform_only:
+                    gap, cpu = gap_at(run_dir, curve[-1], stamp_of(cfg.model_dump(mode="json"), curve[-1]))
+                    cpu_now += cpu
+                    gaps.append({"subject": subject, "variant": variant, "seed": seed, "step": curve[-1], **gap})
+                budget = read_json(run_dir / "budget.json") if (run_dir / "budget.json").is_file() else {}
+                runs.append({"subject": subject, "variant": variant, "seed": seed, **budget})
     total = time.perf_counter() - t0
     load_end = os.getloadavg()
-    agg = aggregate(rows, variants)
-    train_s = [r["train"]["seconds"] for r in rows if r["train"]["seconds"] is not None]
+    final = [r for r in rows if r["step"] == curve[-1]]
+    agg = aggregate(final, variants)
+    proto = "official" if final and "official" in final[0]["summary"] else (protocol_names(final[0]) if final else "")
+    curves_md, data = curve_tables(rows, variants, str(proto), rule)
+    pngs = []
+    for subject, panels in data.items():
+        pngs.append(
+            curve_png(out / f"{subject}.png", f"{subject}: {' vs '.join(variants)}, {len(seeds)} seeds", panels)
+        )
+    train_cpu = sum(float(r.get("train_cpu_s", 0.0)) for r in runs)
+    gap_lines = [
+        f"- {g['subject']} {g['variant']} seed {g['seed']} at step {g['step']}: CD train mode {fmt(g['cd_train'])} / "
+        f"eval mode {fmt(g['cd_eval'])}; generated points → scan {fmt(g['gen_train'])} / {fmt(g['gen_eval'])} "
+        f"(1e-4 m²); mean shift of the generated points between the modes {fmt(g['gen_shift'], 1)} mm"
+        for g in gaps
+    ]
     text = "\n".join(
         [
-            f"# Fidelity: {' vs '.join(variants)} ({args.config.name}), {len(seeds)} seeds",
+            f"# Fidelity: {' vs '.join(variants)} ({args.config.name}), {len(seeds)} seeds, curve {curve}",
             "",
-            f"preset {spec.get('preset', 'tiny')}, {steps or 'config'} training steps per run, seeds {seeds}, split "
-            f"`{split}` ({len(rows[0]['frames']) if rows else 0} frames), torch threads {args.threads}; total "
-            f"{total:.0f} s (training {sum(train_s):.0f} s over {len(train_s)} runs trained now); load average "
-            f"(1/5/15 min) {load_start[0]:.2f}/{load_start[1]:.2f}/{load_start[2]:.2f} at the start, "
+            f"preset {spec.get('preset', 'tiny')}, batch {run_config(spec, subjects[0], variants[0], 0).batch_size}, "
+            f"seeds {seeds}, split `{split}` ({len(rows[0]['frames']) if rows else 0} frames), torch threads "
+            f"{args.threads}; training CPU over all sittings {train_cpu:.0f} s ({train_cpu / 3600:.2f} h) over "
+            f"{len(runs)} runs; this sitting {total:.0f} s wall, {cpu_now:.0f} s CPU; load average (1/5/15 min) "
+            f"{load_start[0]:.2f}/{load_start[1]:.2f}/{load_start[2]:.2f} at the start, "
             f"{load_end[0]:.2f}/{load_end[1]:.2f}/{load_end[2]:.2f} at the end, on {os.cpu_count()} cores.",
             "",
             "Units: MSE 1e-2, CD 1e-4 m², NML 1e-1 (official: L1/3, paper: ‖·‖₁); 'loose' = cut-map region 2 vs GT "
             "scan label 2. Lower is better everywhere. mean ± sample std over the seeds; 'exceeds spread' = "
-            f"|Welch t| > the two-sided 5 % Student t of n_a + n_b − 2 dof ({t_crit(len(seeds), len(seeds)):.2f}).",
+            f"|Welch t| > the two-sided 5 % Student t of n_a + n_b − 2 dof ({t_crit(len(seeds), len(seeds)):.2f}). "
+            f"Converged: the seed mean moved < {100 * rule['tolerance']:.0f} % over the last "
+            f"{100 * rule['window']:.0f} % of the steps.",
+            "",
+            f"## At step {curve[-1]}",
             "",
             table(agg, variants),
+            "## Curves",
+            "",
+            curves_md,
+            "## Train mode vs eval mode (two batches of training frames, symmetric squared CD)",
+            "",
+            *(gap_lines or ["- (no run with a generator)"]),
+            "",
         ]
     )
     atomic_write_text(out / "fidelity.md", text)
@@ -268,16 +447,20 @@ def main() -> int:
             "config": str(args.config),
             "spec": spec,
             "seeds": seeds,
-            "steps": steps,
+            "curve": curve,
+            "rule": rule,
             "total_s": total,
+            "train_cpu_s": train_cpu,
             "loadavg_start": list(load_start),
             "loadavg_end": list(load_end),
             "rows": rows,
             "aggregate": agg,
+            "gaps": gaps,
+            "runs": runs,
         },
     )
     print(text)
-    print(f"wrote {out / 'fidelity.md'}")
+    print(f"wrote {out / 'fidelity.md'}, {', '.join(str(p) for p in pngs)}")
     return 0
 
 

@@ -18,7 +18,7 @@ far more memory (`--batch 0` runs each preset's own batch; the peak resident mem
 shared machine depend on its load (printed); the CPU seconds of a step depend much less on it.
 
 Run: .venv/bin/python benchmarks/train_step.py [--subject demo-skirt] [--presets official tiny] [--batch 2]
-     [--steps 2] [--device cpu|cuda] [--threads N]
+     [--steps 2] [--generated-points garment|N] [--deform-only] [--device cpu|cuda] [--threads N]
 """
 
 from __future__ import annotations
@@ -167,6 +167,10 @@ def bench_preset(preset: str, shards: Path, subject: str, args: argparse.Namespa
     over: dict[str, Any] = {"device": args.device, "checkpoint_every": 0, "num_workers": args.workers}
     if args.batch:
         over["batch_size"] = args.batch
+    if args.generated_points:
+        over["generated_points"] = int(args.generated_points) if args.generated_points.isdigit() else "garment"
+    if args.deform_only:
+        over["deform_only"] = True
     cfg = TrainConfig.from_preset(preset).with_overrides(over, "benchmark")
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -212,6 +216,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="batch size; 0: the preset's (official: 8, see above)")
     ap.add_argument("--steps", type=int, default=2, help="steps timed plain, then as many instrumented")
     ap.add_argument("--workers", type=int, default=0, help="DataLoader workers (the default config's: 0)")
+    ap.add_argument("--generated-points", default=None, help="N_g: 'garment' (32,768 long dress, else 16,384) or N")
+    ap.add_argument("--deform-only", action="store_true", help="the ablation without the generator")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--cache-dir", default=os.environ.get("FREECLOTH_CACHE", "~/.cache/freecloth"))

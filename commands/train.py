@@ -264,9 +264,13 @@ def _train(
         if config is None:  # continue with the stored config; flags may change epochs/device
             stored = TrainConfig.model_validate(load_checkpoint(ckpt_path)["config"])
             cfg = make_config(preset, None, epochs, device, ablation, seed, base=stored, amp=amp)
-    from model.train.checkpoints import build_model
+    from model.train.checkpoints import build_model, garment_of
+    from model.train.config import batch_norm_warning
     from model.train.loop import train
 
+    warning = batch_norm_warning(cfg, garment_of(shards_dir))
+    if warning and console is not None:
+        console.print(f"warning: {warning}", markup=False, highlight=False)
     if dry_run:
         model = build_model(cfg, shards_dir, "cpu")
         report = parameter_report(cfg, model, model.n_body_points)

@@ -33,6 +33,7 @@ OPTION_VALUES: dict[str, tuple[str, ...]] = {
     "unclothed_normals": ("predicted", "body"),
     "condition_sampling": ("pool", "first", "uv"),
 }
+GLOBAL_NORMS = ("batch", "group", "none")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,10 @@ class PartEncoderConfig:
     global_out: int = 256
     use_se: bool = True
     se_reduction: int = 16
+    # The norm after the pooled global code's Linear: "batch" (official, SpareNet's BatchNorm1d over the B items; a
+    # binary code at batch 2: `model.net.encoders.GlobalPointNet`), "group" (GroupNorm over the item's own channels)
+    # or "none" (Linear + ReLU). Only the batch norm depends on the other items of the batch.
+    global_norm: str = "batch"
 
     @property
     def part_dim(self) -> int:
@@ -268,6 +273,10 @@ class ModelConfig:
         for key, allowed in OPTION_VALUES.items():
             if getattr(self, key) not in allowed:
                 problems.append(f"{key}: {getattr(self, key)!r} is not one of {', '.join(allowed)}")
+        if self.part_encoder.global_norm not in GLOBAL_NORMS:
+            problems.append(
+                f"part_encoder.global_norm: {self.part_encoder.global_norm!r} is not one of {', '.join(GLOBAL_NORMS)}"
+            )
         if problems:
             raise FreeclothError(f"model config '{self.name}': " + "; ".join(problems))
         return self

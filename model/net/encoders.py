@@ -295,14 +295,37 @@ class SELayer1d(nn.Module):
         return x * self.fc(x.mean(dim=-2)).unsqueeze(-2)
 
 
+def _head_norm(kind: str, channels: int) -> nn.Module:
+    """The norm of a pooled (B, C) code: BatchNorm1d over the batch, GroupNorm over channel groups (8 when C allows,
+    so each group has C / 8 channels), or identity."""
+    if kind == "batch":
+        return nn.BatchNorm1d(channels)
+    if kind == "group":
+        return nn.GroupNorm(8 if channels % 8 == 0 else 1, channels)
+    if kind == "none":
+        return nn.Identity()
+    raise ValueError(f"head norm must be 'batch', 'group' or 'none', got {kind!r}")
+
+
 class GlobalPointNet(nn.Module):
     """Global PointNet (SpareNet's PointNetfeat): per-point Linear+BN(+SE)+ReLU for all but the last width, Linear+BN
-    for the last, max-pool over points, then Linear+BN+ReLU.
+    for the last, max-pool over points, then Linear + `head_norm` + ReLU.
 
-    x: (B, N, in_ch) → (B, out_ch). BatchNorm in training mode needs B ≥ 2 for the pooled layer.
+    x: (B, N, in_ch) → (B, out_ch). head_norm "batch" (official) normalises each channel of the pooled code over the
+    B items of the batch: in training that needs B ≥ 2, and at B = 2 every channel becomes ±1 (after the ReLU a binary
+    code) while evaluation (running statistics) sees continuous values; "group" (GroupNorm over the item's own
+    channels) and "none" are the same function in training and evaluation.
     """
 
-    def __init__(self, in_ch: int, widths: tuple[int, ...], out_ch: int, use_se: bool, se_reduction: int) -> None:
+    def __init__(
+        self,
+        in_ch: int,
+        widths: tuple[int, ...],
+        out_ch: int,
+        use_se: bool,
+        se_reduction: int,
+        head_norm: str = "batch",
+    ) -> None:
         super().__init__()
         self.linears = nn.ModuleList()
         self.norms = nn.ModuleList()
@@ -313,7 +336,7 @@ class GlobalPointNet(nn.Module):
             last = i == len(widths) - 1
             self.ses.append(SELayer1d(w, se_reduction) if use_se and not last else nn.Identity())
             in_ch = w
-        self.head = nn.Sequential(nn.Linear(in_ch, out_ch), nn.BatchNorm1d(out_ch), nn.ReLU(inplace=True))
+        self.head = nn.Sequential(nn.Linear(in_ch, out_ch), _head_norm(head_norm, out_ch), nn.ReLU(inplace=True))
         self.out_ch = out_ch
 
     def forward(self, x: Tensor) -> Tensor:
@@ -343,7 +366,9 @@ class PartPoseEncoder(nn.Module):
             raise ValueError("the part encoder's features are posed xyz + posed normal: in_features must be 6")
         self.cfg = cfg
         self.part_net = PointNet2(cfg.in_features, cfg.sa, None, cfg.use_xyz)
-        self.global_net = GlobalPointNet(cfg.in_features, cfg.global_mlp, cfg.global_out, cfg.use_se, cfg.se_reduction)
+        self.global_net = GlobalPointNet(
+            cfg.in_features, cfg.global_mlp, cfg.global_out, cfg.use_se, cfg.se_reduction, cfg.global_norm
+        )
         self.topology = TopologyBuffers(len(cfg.sa))
         self.style_dim = self.part_net.out_ch + self.global_net.out_ch
 

@@ -36,6 +36,7 @@ __all__ = [
     "RESUME_MUTABLE",
     "LossConfig",
     "TrainConfig",
+    "batch_norm_warning",
     "generated_points_for",
     "load_config_file",
     "resolve_device",
@@ -203,6 +204,27 @@ def generated_points_for(setting: str | int | None, garment: str | None) -> int 
             LONG_DRESS_POINTS if garment is not None and garment.lower() in LONG_DRESSES else DEFAULT_GENERATED_POINTS
         )
     return None if setting is None else int(setting)
+
+
+# Below this batch the generator's batch-normalised global code differs between training and evaluation by more than
+# its seed spread (benchmarks/batch_norm.py); the official code trains at 8.
+BATCH_NORM_MIN_BATCH = 4
+
+
+def batch_norm_warning(cfg: TrainConfig, garment: str | None = None) -> str | None:
+    """One line for a run whose generator normalises its pooled global code over fewer than `BATCH_NORM_MIN_BATCH`
+    items (what the layer does, what it causes, what to do); None when the batch is large enough, the run has no
+    generator or the norm does not use batch statistics."""
+    if cfg.deform_only or cfg.batch_size >= BATCH_NORM_MIN_BATCH:
+        return None
+    if cfg.get_model_config(garment).part_encoder.global_norm != "batch":
+        return None
+    return (
+        f"batch_size {cfg.batch_size}: the generator's part encoder batch-normalises its global code over the "
+        f"{cfg.batch_size} items of a batch, which makes it near-binary in training but continuous in evaluation "
+        f"(train and eval predictions differ: benchmarks/batch_norm.py); use batch_size >= {BATCH_NORM_MIN_BATCH} "
+        "(official: 8) or model.part_encoder.global_norm: group"
+    )
 
 
 def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:

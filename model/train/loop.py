@@ -215,7 +215,7 @@ def _setup(cfg: TrainConfig, shards_dir: Path, run_dir: Path, resume: bool, subj
     needs_pair = model.generator is not None
     if needs_pair and n_frames < 2:
         raise FreeclothError(f"{shards_dir}: train split has {n_frames} frame(s); training needs at least 2")
-    if needs_pair and cfg.batch_size < 2:
+    if needs_pair and cfg.batch_size < 2 and model.config.part_encoder.global_norm == "batch":
         raise FreeclothError(
             f"batch_size: {cfg.batch_size} is too small: the part encoder's global PointNet normalises over the batch "
             "(use >= 2, or --ablation deform-only)"
