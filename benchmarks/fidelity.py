@@ -358,52 +358,73 @@ def main() -> int:
     cpu_now = 0.0
     rows: list[dict[str, Any]] = []
     gaps: list[dict[str, Any]] = []
-    runs: list[dict[str, Any]] = []
-    for subject in subjects:
-        shards = shards_of(subject, cache)
-        for variant in variants:
-            for seed in seeds:
-                cfg = run_config(spec, subject, variant, seed)
-                run_dir = out / f"{subject}-{variant}-s{seed}"
-                for step in curve:
-                    stamp = stamp_of(cfg.model_dump(mode="json"), str(shards), split, frames, ev, step)
-                    done = (run_dir / f"eval-{split}-step{step:06d}" / "stamp.json").is_file() and read_json(
-                        run_dir / f"eval-{split}-step{step:06d}" / "stamp.json"
-                    ) == {"stamp": stamp}
-                    if not done:
-                        log(t0, f"{subject} {variant} seed {seed}: training to step {step} (batch {cfg.batch_size})")
-                        tr = train_to(cfg, shards, run_dir, subject, step, args.fresh and step == curve[0])
-                        cpu_now += tr["cpu_s"]
-                        log(t0, f"{subject} {variant} seed {seed}: evaluating step {step} on '{split}'")
-                    res, cpu = evaluate_at(run_dir, step, split, frames, ev, args.threads, stamp)
-                    cpu_now += cpu
-                    rows.append(
-                        {
-                            "subject": subject,
-                            "variant": variant,
-                            "seed": seed,
-                            "step": step,
-                            "summary": {p: summary(res, p) for p in protocol_names(res)},
-                            "frames": res["frames"],
-                        }
-                    )
-                if not cfg.deform_only:
-                    gap, cpu = gap_at(run_dir, curve[-1], stamp_of(cfg.model_dump(mode="json"), curve[-1]))
-                    cpu_now += cpu
-                    gaps.append({"subject": subject, "variant": variant, "seed": seed, "step": curve[-1], **gap})
-                budget = read_json(run_dir / "budget.json") if (run_dir / "budget.json").is_file() else {}
-                runs.append({"subject": subject, "variant": variant, "seed": seed, **budget})
-    total = time.perf_counter() - t0
-    load_end = os.getloadavg()
-    final = [r for r in rows if r["step"] == curve[-1]]
+    shards = {subject: shards_of(subject, cache) for subject in subjects}
+    jobs = [(subject, variant, seed) for subject in subjects for variant in variants for seed in seeds]
+    # Step-major: every run reaches a curve step before any goes further, and the report is rewritten after each
+    # step, so a sitting that ends early leaves whole curves up to the last step it finished.
+    for step in curve:
+        for subject, variant, seed in jobs:
+            cfg = run_config(spec, subject, variant, seed)
+            run_dir = out / f"{subject}-{variant}-s{seed}"
+            stamp = stamp_of(cfg.model_dump(mode="json"), str(shards[subject]), split, frames, ev, step)
+            stamp_path = run_dir / f"eval-{split}-step{step:06d}" / "stamp.json"
+            if not (stamp_path.is_file() and read_json(stamp_path) == {"stamp": stamp}):
+                log(t0, f"{subject} {variant} seed {seed}: training to step {step} (batch {cfg.batch_size})")
+                tr = train_to(cfg, shards[subject], run_dir, subject, step, args.fresh and step == curve[0])
+                cpu_now += tr["cpu_s"]
+                log(t0, f"{subject} {variant} seed {seed}: evaluating step {step} on '{split}'")
+            res, cpu = evaluate_at(run_dir, step, split, frames, ev, args.threads, stamp)
+            cpu_now += cpu
+            rows.append(
+                {
+                    "subject": subject,
+                    "variant": variant,
+                    "seed": seed,
+                    "step": step,
+                    "summary": {p: summary(res, p) for p in protocol_names(res)},
+                    "frames": res["frames"],
+                }
+            )
+            if step == curve[-1] and not cfg.deform_only:
+                gap, cpu = gap_at(run_dir, step, stamp_of(cfg.model_dump(mode="json"), step))
+                cpu_now += cpu
+                gaps.append({"subject": subject, "variant": variant, "seed": seed, "step": step, **gap})
+        runs = []
+        for subject, variant, seed in jobs:
+            budget_path = out / f"{subject}-{variant}-s{seed}" / "budget.json"
+            runs.append(
+                {
+                    "subject": subject,
+                    "variant": variant,
+                    "seed": seed,
+                    **(read_json(budget_path) if budget_path.is_file() else {}),
+                }
+            )
+        context = {
+            "args": args, "spec": spec, "subjects": subjects, "variants": variants, "seeds": seeds, "curve": curve,
+            "rule": rule, "split": split, "t0": t0, "cpu_now": cpu_now, "load_start": load_start, "out": out,
+        }  # fmt: skip
+        write_report(rows, gaps, runs, step, context)
+    return 0
+
+
+def write_report(
+    rows: list[dict[str, Any]], gaps: list[dict[str, Any]], runs: list[dict[str, Any]], done: int, c: dict[str, Any]
+) -> None:
+    """Write fidelity.md / fidelity.json / <subject>.png for the curve up to step `done` and print the Markdown."""
+    args, spec, variants, seeds, curve, rule, out = (
+        c["args"], c["spec"], c["variants"], c["seeds"], c["curve"], c["rule"], c["out"]
+    )  # fmt: skip
+    load_start, load_end = c["load_start"], os.getloadavg()
+    total = time.perf_counter() - c["t0"]
+    final = [r for r in rows if r["step"] == done]
     agg = aggregate(final, variants)
     proto = "official" if final and "official" in final[0]["summary"] else (protocol_names(final[0]) if final else "")
     curves_md, data = curve_tables(rows, variants, str(proto), rule)
     pngs = []
     for subject, panels in data.items():
-        pngs.append(
-            curve_png(out / f"{subject}.png", f"{subject}: {' vs '.join(variants)}, {len(seeds)} seeds", panels)
-        )
+        title = f"{subject}: {' vs '.join(variants)}, {len(seeds)} seeds, {proto} protocol"
+        pngs.append(curve_png(out / f"{subject}.png", title, panels))
     train_cpu = sum(float(r.get("train_cpu_s", 0.0)) for r in runs)
     gap_lines = [
         f"- {g['subject']} {g['variant']} seed {g['seed']} at step {g['step']}: CD train mode {fmt(g['cd_train'])} / "
@@ -411,16 +432,18 @@ def main() -> int:
         f"(1e-4 m²); mean shift of the generated points between the modes {fmt(g['gen_shift'], 1)} mm"
         for g in gaps
     ]
+    batch = run_config(spec, c["subjects"][0], variants[0], 0).batch_size
+    status = "finished" if done == curve[-1] else f"in progress: curve done to step {done} of {curve[-1]}"
     text = "\n".join(
         [
-            f"# Fidelity: {' vs '.join(variants)} ({args.config.name}), {len(seeds)} seeds, curve {curve}",
+            f"# Fidelity: {' vs '.join(variants)} ({args.config.name}), {len(seeds)} seeds, curve {curve} ({status})",
             "",
-            f"preset {spec.get('preset', 'tiny')}, batch {run_config(spec, subjects[0], variants[0], 0).batch_size}, "
-            f"seeds {seeds}, split `{split}` ({len(rows[0]['frames']) if rows else 0} frames), torch threads "
+            f"preset {spec.get('preset', 'tiny')}, batch {batch}, seeds {seeds}, split `{c['split']}` "
+            f"({len(rows[0]['frames']) if rows else 0} frames), torch threads "
             f"{args.threads}; training CPU over all sittings {train_cpu:.0f} s ({train_cpu / 3600:.2f} h) over "
-            f"{len(runs)} runs; this sitting {total:.0f} s wall, {cpu_now:.0f} s CPU; load average (1/5/15 min) "
+            f"{len(runs)} runs; this sitting {total:.0f} s wall, {c['cpu_now']:.0f} s CPU; load average (1/5/15 min) "
             f"{load_start[0]:.2f}/{load_start[1]:.2f}/{load_start[2]:.2f} at the start, "
-            f"{load_end[0]:.2f}/{load_end[1]:.2f}/{load_end[2]:.2f} at the end, on {os.cpu_count()} cores.",
+            f"{load_end[0]:.2f}/{load_end[1]:.2f}/{load_end[2]:.2f} now, on {os.cpu_count()} cores.",
             "",
             "Units: MSE 1e-2, CD 1e-4 m², NML 1e-1 (official: L1/3, paper: ‖·‖₁); 'loose' = cut-map region 2 vs GT "
             "scan label 2. Lower is better everywhere. mean ± sample std over the seeds; 'exceeds spread' = "
@@ -428,7 +451,7 @@ def main() -> int:
             f"Converged: the seed mean moved < {100 * rule['tolerance']:.0f} % over the last "
             f"{100 * rule['window']:.0f} % of the steps.",
             "",
-            f"## At step {curve[-1]}",
+            f"## At step {done}",
             "",
             table(agg, variants),
             "## Curves",
@@ -436,7 +459,7 @@ def main() -> int:
             curves_md,
             "## Train mode vs eval mode (two batches of training frames, symmetric squared CD)",
             "",
-            *(gap_lines or ["- (no run with a generator)"]),
+            *(gap_lines or ["- (measured at the last curve step)"]),
             "",
         ]
     )
@@ -444,24 +467,13 @@ def main() -> int:
     write_json(
         out / "fidelity.json",
         {
-            "config": str(args.config),
-            "spec": spec,
-            "seeds": seeds,
-            "curve": curve,
-            "rule": rule,
-            "total_s": total,
-            "train_cpu_s": train_cpu,
-            "loadavg_start": list(load_start),
-            "loadavg_end": list(load_end),
-            "rows": rows,
-            "aggregate": agg,
-            "gaps": gaps,
-            "runs": runs,
+            "config": str(args.config), "spec": spec, "seeds": seeds, "curve": curve, "done": done, "rule": rule,
+            "total_s": total, "train_cpu_s": train_cpu, "loadavg_start": list(load_start),
+            "loadavg_end": list(load_end), "rows": rows, "aggregate": agg, "gaps": gaps, "runs": runs,
         },
-    )
-    print(text)
-    print(f"wrote {out / 'fidelity.md'}, {', '.join(str(p) for p in pngs)}")
-    return 0
+    )  # fmt: skip
+    print(text, flush=True)
+    print(f"wrote {out / 'fidelity.md'}, {', '.join(str(p) for p in pngs)}", flush=True)
 
 
 if __name__ == "__main__":

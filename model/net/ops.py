@@ -237,7 +237,9 @@ def _knn_index_scipy(query: Tensor, ref: Tensor, k: int) -> Tensor:
     r = ref.detach().cpu().numpy().astype(np.float64)
     out = np.empty((q.shape[0], q.shape[1], k), dtype=np.int64)
     for i in range(q.shape[0]):
-        _, idx = cKDTree(r[i]).query(q[i], k=k, workers=-1)
+        # leafsize 64 (scipy's default: 16): 1.5-1.7x faster exact queries from points far off a sampled surface
+        # (a loose scan vs a body-hugging prediction: benchmarks/train_step.py), the same neighbours up to ties
+        _, idx = cKDTree(r[i], leafsize=64).query(q[i], k=k, workers=-1)
         out[i] = np.asarray(idx, dtype=np.int64).reshape(q.shape[1], k)
     return torch.from_numpy(out).to(query.device)
 
