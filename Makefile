@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 SUBJECT ?= demo-skirt
 
-.PHONY: install browser demo test fuzz lint bench fidelity clean
+.PHONY: install browser demo test fuzz lint bench fidelity fidelity-full clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -47,8 +47,11 @@ bench: install
 	$(BIN)/python benchmarks/view.py
 	$(BIN)/python benchmarks/timings.py
 
-fidelity: install  ## hybrid vs deform-only, 3 seeds, both protocols, on demo-longdress + demo-skirt (CPU, ~30 min)
-	$(BIN)/python benchmarks/fidelity.py
+fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds, sim-longdress (CPU, ~1 h 10 min)
+	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml
+
+fidelity-full: install  ## the same at the paper's N_g on sim-longdress, sim-skirt, demo-longdress (CPU: many hours)
+	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity.yaml
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache
