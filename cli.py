@@ -94,6 +94,12 @@ class RichReporter:
     def stage_advance(self, stage: str, n: int = 1) -> None:
         self.progress.advance(self.tasks[stage], n)
 
+    def stage_status(self, stage: str, text: str) -> None:
+        # on the row while it runs, and kept as a line above the bars: it is one-time work the user should see
+        self.progress.update(self.tasks[stage], status=text)
+        if not self.progress.disable:
+            self.progress.console.print(f"{stage}: {text}", markup=False, highlight=False)
+
     def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
         t = self.tasks[stage]
         total = self.progress.tasks[self.progress.task_ids.index(t)].total or 1

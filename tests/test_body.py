@@ -10,7 +10,15 @@ import pytest
 import torch
 import trimesh
 
-from pipeline.body.anny import AnnyBody, Phenotype, default_cache_dir, model_data_path
+from pipeline.body.anny import (
+    AnnyBody,
+    Phenotype,
+    default_cache_dir,
+    ensure_model_data,
+    model_data_path,
+    shipped_model_data,
+    shipped_versions,
+)
 from pipeline.body.arrays import BODY_KEYS, build_body_arrays, load_body_arrays
 from pipeline.body.model import BodyModel, PosedBody, load_body_model
 from pipeline.body.parts import LEG_PARTS, NO_SEGMENT, UNCLOTHED_PARTS, Part, parts_png
@@ -189,6 +197,100 @@ def test_corrupt_model_data_is_an_artifact_error(tmp_path: Path) -> None:
     path.write_bytes(b"not a safetensors file")
     with pytest.raises(ArtifactError, match="unreadable anny model data"):
         AnnyBody(cache_dir=tmp_path)
+
+
+def _no_builder(monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_build(*_a: object, **_k: object) -> None:
+        raise AssertionError("anny's builder must not run when the shipped model data fits")
+
+    monkeypatch.setattr("pipeline.body.anny._build_model_data", no_build)
+
+
+def test_shipped_model_data_unpacks_byte_identical(
+    body_model: AnnyBody, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hashlib
+
+    import anny
+
+    shipped = shipped_model_data(model_data_path(tmp_path).name)
+    assert shipped is not None, f"no shipped model data for the installed anny {anny.__version__}"
+    _no_builder(monkeypatch)
+    lines: list[str] = []
+    path = ensure_model_data(tmp_path, status=lines.append)
+    assert lines == [f"unpacking anny {anny.__version__}'s shipped model data (once, ~2 s)"]
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == shipped[1]
+    # the machine's model data (built here by anny's builder, or unpacked) has the same bytes
+    assert path.read_bytes() == body_model.model_path.read_bytes()
+    assert sorted(q.name for q in path.parent.iterdir()) == [path.name, path.name + ".lock"]  # no temp left
+    again = AnnyBody(cache_dir=tmp_path, status=lines.append)
+    assert len(lines) == 1  # made once
+    np.testing.assert_array_equal(again.canonical_vertices, body_model.canonical_vertices)
+
+
+def test_another_anny_version_builds_and_says_so(
+    body_model: AnnyBody, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pipeline.body.anny as mod
+
+    built: list[Path] = []
+
+    def fake_build(path: Path) -> None:  # anny's builder would take ~5 min: copy the machine's data instead
+        built.append(path)
+        path.write_bytes(body_model.model_path.read_bytes())
+
+    monkeypatch.setattr(mod, "anny_version", lambda: "0.0.1")
+    monkeypatch.setattr(mod, "_build_model_data", fake_build)
+    lines: list[str] = []
+    path = ensure_model_data(tmp_path, status=lines.append)
+    assert built == [path] and path.name == "anny-noeyes-notongue-0.0.1.safetensors"
+    assert len(lines) == 2, lines
+    ships = ", ".join(shipped_versions())
+    assert lines[0].startswith(f"anny 0.0.1: freecloth ships model data for anny {ships} only: building it once")
+    assert "~5 min of CPU on one core" in lines[0] and str(path) in lines[0]
+    assert lines[1].startswith("built anny 0.0.1's model data in ")
+
+
+def test_shipped_model_data_failing_its_checksum_is_rebuilt(
+    body_model: AnnyBody, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import lzma
+
+    import pipeline.body.anny as mod
+
+    name = model_data_path(tmp_path).name
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    (shipped / f"{name}.xz").write_bytes(lzma.compress(b"not the model data"))
+    (shipped / "SHA256SUMS").write_text(f"{'0' * 64}  {name}\n")
+    monkeypatch.setattr(mod, "SHIPPED_DIR", shipped)
+    monkeypatch.setattr(mod, "_build_model_data", lambda p: p.write_bytes(body_model.model_path.read_bytes()))
+    lines: list[str] = []
+    path = ensure_model_data(tmp_path / "cache", status=lines.append)
+    assert path.read_bytes() == body_model.model_path.read_bytes()
+    assert lines[1] == f"{shipped / (name + '.xz')}: unpacked bytes differ from {shipped / 'SHA256SUMS'}: " + (
+        f"building it once with anny's builder (~5 min of CPU on one core; cached as {path})"
+    )
+
+
+def test_body_stage_shows_the_unpacking_on_its_row(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import anny
+
+    from pipeline.dag import PIPELINE
+    from pipeline.engine.cache import Cache, NullReporter
+    from pipeline.subject import find_subject
+
+    class Recorder(NullReporter):
+        def __init__(self) -> None:
+            self.status: list[tuple[str, str]] = []
+
+        def stage_status(self, stage: str, text: str) -> None:
+            self.status.append((stage, text))
+
+    _no_builder(monkeypatch)
+    rep = Recorder()
+    PIPELINE.run(find_subject("demo-skirt"), Cache(tmp_path), ["body"], reporter=rep)  # an empty cache: no models/
+    assert rep.status == [("body", f"unpacking anny {anny.__version__}'s shipped model data (once, ~2 s)")]
 
 
 def test_no_network_during_load_and_pose(monkeypatch: pytest.MonkeyPatch) -> None:

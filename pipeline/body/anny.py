@@ -1,8 +1,10 @@
 """The anny body model (topology "anny-noeyes-notongue": 13,348 vertices, 26,692 triangles, one closed genus-0 shell).
 
-anny's one-time build (~1 min) is cached per machine as compact float32 model data (anny's ModelData, ~26 MB)
-under ``<cache_dir>/models/anny-noeyes-notongue-<anny version>.safetensors``; later loads rebuild the model from it
-in well under a second, without anny's own cache.
+anny's model is kept per machine as compact float32 model data (anny's ModelData, 26 MB) under
+``<cache_dir>/models/anny-noeyes-notongue-<anny version>.safetensors``; loads rebuild the model from it in well under a
+second, without anny's own cache. freecloth ships that file for one anny version (``pipeline/body/data/``, xz, 11 MB,
+byte-identical to a local build: ``benchmarks/anny_model_data.py`` proves it), so a first run only unpacks it; another
+anny version runs anny's own builder once instead (~5 min of CPU on one core).
 
 Pose vector (``pose_dim = 3 * J + 3``, J = 104 bones, ``bone_names`` order):
     pose[3 j : 3 j + 3]  axis-angle rotation (radians) of bone j relative to its parent, *relative to the rest
@@ -22,7 +24,7 @@ import fcntl
 import numbers
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -104,20 +106,83 @@ def model_data_path(cache_dir: Path | None = None) -> Path:
     return root / "models" / f"{TOPOLOGY}-{anny_version()}.safetensors"
 
 
-def ensure_model_data(cache_dir: Path | None = None) -> Path:
-    """The model-data file, built once per machine (under a file lock, written atomically) if missing.
+SHIPPED_DIR = Path(__file__).with_name("data")  # the shipped model data, its SHA256SUMS and licence notices
 
-    Building runs anny's own builder (which uses anny's cache in $ANNY_CACHE_DIR when present, ~1 min otherwise).
-    """
+
+def shipped_model_data(name: str) -> tuple[Path, str] | None:
+    """(xz file, sha256 of its unpacked bytes) of the shipped model data called `name`, or None when not shipped."""
+    xz = SHIPPED_DIR / f"{name}.xz"
+    sums = SHIPPED_DIR / "SHA256SUMS"
+    if not xz.exists() or not sums.exists():
+        return None
+    for line in sums.read_text().splitlines():
+        digest, _, file = line.partition("  ")
+        if file == name:
+            return xz, digest
+    return None
+
+
+def shipped_versions() -> list[str]:
+    """The anny versions whose model data ships with freecloth."""
+    prefix = f"{TOPOLOGY}-"
+    return sorted(p.name[len(prefix) : -len(".safetensors.xz")] for p in SHIPPED_DIR.glob(f"{prefix}*.safetensors.xz"))
+
+
+def _stderr_status(text: str) -> None:
+    import sys
+
+    print(text, file=sys.stderr, flush=True)
+
+
+def ensure_model_data(cache_dir: Path | None = None, status: Callable[[str], None] | None = None) -> Path:
+    """The model-data file, made once per machine (under a file lock, written atomically) if missing: unpacked from
+    the shipped copy when it is for the installed anny version (~2 s), else built by anny's own builder (~5 min of
+    CPU on one core without anny's cache in $ANNY_CACHE_DIR). `status` gets a line before each slow step (default:
+    stderr); the CLI shows it on the stage's progress row."""
     path = model_data_path(cache_dir)
     if path.exists():
         return path
+    say = status or _stderr_status
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_name(path.name + ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not path.exists():
+        if not path.exists() and not _unpack_shipped(path, say):
+            import time
+
+            t0 = time.monotonic()
             _build_model_data(path)
+            say(f"built anny {anny_version()}'s model data in {time.monotonic() - t0:.0f} s (once: {path})")
     return path
+
+
+def _unpack_shipped(path: Path, say: Callable[[str], None]) -> bool:
+    """Write the shipped model data for `path`'s anny version to `path`; False (having said why) when there is none
+    for this version or it fails its checksum."""
+    import hashlib
+    import lzma
+
+    from pipeline.engine.io import atomic_write_bytes
+
+    version = anny_version()
+    build = f"building it once with anny's builder (~5 min of CPU on one core; cached as {path})"
+    shipped = shipped_model_data(path.name)
+    if shipped is None:
+        versions = shipped_versions()
+        ships = f"model data for anny {', '.join(versions)} only" if versions else "no anny model data"
+        say(f"anny {version}: freecloth ships {ships}: {build}")
+        return False
+    xz, digest = shipped
+    say(f"unpacking anny {version}'s shipped model data (once, ~2 s)")
+    try:
+        blob = lzma.decompress(xz.read_bytes())
+    except lzma.LZMAError as e:
+        say(f"{xz}: unreadable ({e}): {build}")
+        return False
+    if hashlib.sha256(blob).hexdigest() != digest:
+        say(f"{xz}: unpacked bytes differ from {SHIPPED_DIR / 'SHA256SUMS'}: {build}")
+        return False
+    atomic_write_bytes(path, blob)
+    return True
 
 
 def _build_model_data(path: Path) -> None:
@@ -201,7 +266,8 @@ class AnnyBody:
     vertex_parts (V,) uint8; skin_indices (V, K) int32 and skin_weights (V, K) (K = 9, rows sum to 1);
     dominant_bone (V,) int32; bone_names (J,); bone_parents (J,) int32 (-1 for the root); rest_bone_heads (J, 3);
     rest_bone_poses (J, 4, 4) rest bone frames; face_segments (F,) uint8 (Part code of anny's shipped
-    head/hand/foot segmentation, parts.NO_SEGMENT elsewhere).
+    head/hand/foot segmentation, parts.NO_SEGMENT elsewhere). `status` gets a line before the one-time making of
+    the model data (see `ensure_model_data`).
     """
 
     name = "anny"
@@ -210,11 +276,12 @@ class AnnyBody:
         self,
         phenotype: Phenotype | Mapping[str, float] | None = None,
         cache_dir: Path | str | None = None,
+        status: Callable[[str], None] | None = None,
     ) -> None:
         import torch
 
         self.phenotype = phenotype if isinstance(phenotype, Phenotype) else Phenotype.from_mapping(phenotype)
-        self.model_path = ensure_model_data(Path(cache_dir) if cache_dir is not None else None)
+        self.model_path = ensure_model_data(Path(cache_dir) if cache_dir is not None else None, status)
         model = _load_anny(self.model_path)
         self._anny = model
         # one intra-op thread: float reductions then do not depend on the machine's thread count, so the same

@@ -10,7 +10,7 @@ Conventions (all bodies): float32, metres, Z up, the body faces -Y, its left is 
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -86,17 +86,18 @@ def load_body_model(
     phenotype: Mapping[str, float] | None = None,
     cache_dir: Path | str | None = None,
     model_path: Path | str | None = None,
+    status: Callable[[str], None] | None = None,
 ) -> BodyModel:
     """The registry: a body model by name.
 
     name: "anny" (default; phenotype keys gender, age, muscle, weight, height, proportions in [0, 1]; its model data
     is cached under cache_dir, default $FREECLOTH_CACHE or ~/.cache/freecloth) or "smplx" (needs `model_path`, the
-    user's SMPL-X model files).
+    user's SMPL-X model files). `status` gets a line before slow one-time work (anny: making its model data).
     """
     if name == "anny":
         from pipeline.body.anny import AnnyBody
 
-        return AnnyBody(phenotype=phenotype, cache_dir=cache_dir)
+        return AnnyBody(phenotype=phenotype, cache_dir=cache_dir, status=status)
     if name == "smplx":
         if model_path is None:
             raise FreeclothError(

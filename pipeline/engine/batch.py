@@ -42,6 +42,9 @@ class SubjectReporter:
     def stage_advance(self, stage: str, n: int = 1) -> None:
         self.inner.stage_advance(self._n(stage), n)
 
+    def stage_status(self, stage: str, text: str) -> None:
+        self.inner.stage_status(self._n(stage), text)
+
     def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
         self.running = ""
         self.inner.stage_done(self._n(stage), key, status, seconds)
@@ -61,6 +64,9 @@ class _QueueReporter:
 
     def stage_advance(self, stage: str, n: int = 1) -> None:
         self.queue.put(("stage_advance", (stage, n)))
+
+    def stage_status(self, stage: str, text: str) -> None:
+        self.queue.put(("stage_status", (stage, text)))
 
     def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
         self.queue.put(("stage_done", (stage, key, status, seconds)))

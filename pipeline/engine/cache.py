@@ -229,6 +229,10 @@ class Reporter(Protocol):
 
     def stage_advance(self, stage: str, n: int = 1) -> None: ...
 
+    def stage_status(self, stage: str, text: str) -> None:
+        """What a running stage is doing now, when it is slow one-time work (a line on its progress row)."""
+        ...
+
     def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None: ...
 
 
@@ -240,6 +244,9 @@ class NullReporter:
         pass
 
     def stage_advance(self, stage: str, n: int = 1) -> None:
+        pass
+
+    def stage_status(self, stage: str, text: str) -> None:
         pass
 
     def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
@@ -266,6 +273,10 @@ class StageContext:
         for it in items:
             yield it
             self.reporter.stage_advance(self.stage.name)
+
+    def status(self, text: str) -> None:
+        """Show what the stage is doing now on its progress row (for slow one-time work)."""
+        self.reporter.stage_status(self.stage.name, text)
 
     def map(
         self,

@@ -206,11 +206,12 @@ def _ray_stage(ctx: StageContext) -> Any:
 
 
 class _Progress:
-    """A Ray actor (no CPU) holding per-stage progress: [total, done] by key. The stage task reports into it; the
-    driver polls it for the progress bar."""
+    """A Ray actor (no CPU) holding per-stage progress: [total, done] and the latest status line by key. The stage
+    task reports into it; the driver polls it for the progress bar."""
 
     def __init__(self) -> None:
         self.state: dict[str, list[int]] = {}
+        self.text: dict[str, str] = {}
 
     def total(self, key: str, n: int) -> None:
         self.state[key] = [n, 0]
@@ -218,9 +219,13 @@ class _Progress:
     def advance(self, key: str, n: int) -> None:
         self.state.setdefault(key, [0, 0])[1] += n
 
-    def take(self, key: str, final: bool = False) -> tuple[int, int]:
+    def status(self, key: str, text: str) -> None:
+        self.text[key] = text
+
+    def take(self, key: str, final: bool = False) -> tuple[int, int, str]:
         t, d = self.state.pop(key, [0, 0]) if final else self.state.get(key, [0, 0])
-        return t, d
+        text = self.text.pop(key, "") if final else self.text.get(key, "")
+        return t, d, text
 
 
 class _RemoteReporter:
@@ -238,6 +243,9 @@ class _RemoteReporter:
     def stage_advance(self, stage: str, n: int = 1) -> None:
         self.actor.advance.remote(self.key, n)
 
+    def stage_status(self, stage: str, text: str) -> None:
+        self.actor.status.remote(self.key, text)
+
     def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
         pass
 
@@ -247,12 +255,15 @@ class _Forward:
 
     def __init__(self, actor: Any, key: str, reporter: Reporter, stage: str) -> None:
         self.actor, self.key, self.reporter, self.stage = actor, key, reporter, stage
-        self.total, self.done = 0, 0
+        self.total, self.done, self.text = 0, 0, ""
 
     def __call__(self, final: bool = False) -> None:
         import ray
 
-        total, done = ray.get(self.actor.take.remote(self.key, final))
+        total, done, text = ray.get(self.actor.take.remote(self.key, final))
+        if text and text != self.text:
+            self.reporter.stage_status(self.stage, text)
+            self.text = text
         if total and total != self.total:
             self.reporter.stage_total(self.stage, total)
             self.total, self.done = total, 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -13,11 +14,13 @@ from pipeline.engine.io import save_npz
 # ------------------------------------------------------------------------------------------------------------ body
 
 
-def body_model_for(ctx_or_params: Any, cache_root: Path) -> Any:
+def body_model_for(ctx_or_params: Any, cache_root: Path, status: Callable[[str], None] | None = None) -> Any:
     from pipeline.body.model import load_body_model
 
     b = ctx_or_params.body
-    return load_body_model(b.model, b.phenotype.model_dump(), cache_dir=cache_root, model_path=b.model_path)
+    return load_body_model(
+        b.model, b.phenotype.model_dump(), cache_dir=cache_root, model_path=b.model_path, status=status
+    )
 
 
 def run_body(ctx: StageContext) -> dict[str, Any]:
@@ -34,7 +37,9 @@ def run_body(ctx: StageContext) -> dict[str, Any]:
         notes = choice_notes(choices)
     else:
         normals = p.body.normals or "vertex"
-        arrays = build_body_arrays(body_model_for(p, ctx.cache.root), resolution=p.body.uv_resolution, normals=normals)
+        arrays = build_body_arrays(
+            body_model_for(p, ctx.cache.root, ctx.status), resolution=p.body.uv_resolution, normals=normals
+        )
         choices = {"normals": normals} if p.body.normals else {}
         notes = [f"normals: {normals} [body.normals]"] if choices else []
     save_npz(ctx.out_dir / "body.npz", **arrays)
