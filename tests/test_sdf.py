@@ -159,3 +159,39 @@ def test_normal_sign_agrees_on_the_rest_body(body_model: AnnyBody) -> None:
     np.testing.assert_allclose(np.abs(normal), np.abs(winding), atol=1e-6)
     clear = np.abs(winding) > 1e-3
     np.testing.assert_array_equal(np.sign(normal[clear]), np.sign(winding[clear]))
+
+
+def test_load_kernels_loads_all_three_and_says_so_only_when_slow(
+    sphere: tuple[np.ndarray, np.ndarray], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import time
+
+    from pipeline.sources.demo import clearance
+
+    lines: list[str] = []
+    clearance.load_kernels(status=lines.append, quiet_s=600.0)  # compiles here if this machine never did
+    assert lines == []
+    wp = sdf_mod.warp_module()
+    loaded: list[object] = []
+
+    def slow_load(module: object, device: str) -> None:
+        assert device == "cpu"
+        loaded.append(module)
+        time.sleep(0.2)
+
+    monkeypatch.setattr(wp, "load_module", slow_load)
+    clearance.load_kernels(status=lines.append, quiet_s=0.05)
+    assert lines == ["compiling warp's distance kernels (once per machine, ~20 s)"]
+    # the near-surface kernel's module and the two SDF kernels' (one module each)
+    assert len(loaded) == 3 and len({id(m) for m in loaded}) == 3
+
+    def broken(module: object, device: str) -> None:
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(wp, "load_module", broken)
+    with pytest.raises(RuntimeError, match="no compiler"):
+        clearance.load_kernels()
+    monkeypatch.undo()
+    v, f = sphere
+    d = clearance.signed_distance_capped(np.array([[R - 0.01, 0, 0], [0, 0, 0]], np.float32), v, f, 0.02)
+    assert d[0] == pytest.approx(-0.01, abs=1e-3) and d[1] == pytest.approx(0.02)  # 1 cm inside; beyond the cap

@@ -65,6 +65,12 @@ def warp_module() -> Any:
     return _wp
 
 
+def sdf_kernels() -> list[Any]:
+    """The two query kernels (winding-number and normal sign), built on first call."""
+    warp_module()
+    return [_kernels["winding"], _kernels["normal"]]
+
+
 def _init_silently(wp: Any) -> None:
     """wp.init() with the native library's 'no CUDA driver' notice (written to fd 2) suppressed."""
     import os

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.engine.cache import Artifact, StageContext
-from pipeline.engine.io import load_npz, read_json, save_npz, save_png, write_json
+from pipeline.engine.io import atomic_write_bytes, load_npz, npz_bytes, read_json, save_npz, save_png, write_json
 
 # ---------------------------------------------------------------------------------------------------------- frames
 
@@ -37,12 +37,25 @@ def _init_worker(state: dict[str, Any]) -> None:
     _WORKER.update(state)
 
 
-def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, dict[str, np.ndarray]]:
+_SHEET_KEYS = ("scan_vertices", "scan_faces", "scan_face_label")
+
+
+def _packed(
+    fid: int, arrays: dict[str, np.ndarray], sheet_ids: set[int]
+) -> tuple[int, bytes, float, dict[str, np.ndarray] | None]:
+    """(frame id, the frame's npz bytes, its clearance, its contact-sheet arrays or None): what the stage keeps."""
+    sheet = {k: arrays[k] for k in _SHEET_KEYS} if fid in sheet_ids else None
+    return fid, npz_bytes(arrays), float(arrays["clearance"][0]), sheet
+
+
+def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, bytes, float, dict[str, np.ndarray] | None]:
     from pipeline.sources.demo.scan import build_frame
 
     fid, pose, seed = job
     w = _WORKER
-    return fid, build_frame(w["model"], w["body"], pose, w["garment"], w["n_scan"], seed, w["scan"])
+    arrays = build_frame(w["model"], w["body"], pose, w["garment"], w["n_scan"], seed, w["scan"])
+    # compressed here, in the worker: deflating the frames one by one in the parent took as long as building them
+    return _packed(fid, arrays, w["sheet_ids"])
 
 
 def run_frames(ctx: StageContext) -> dict[str, Any]:
@@ -73,25 +86,36 @@ def run_frames(ctx: StageContext) -> dict[str, Any]:
             # per-frame seed from (subject seed, frame id): independent of worker scheduling
             jobs.append((fid, pose, int(np.random.SeedSequence([p.frames.seed, fid]).generate_state(1)[0])))
             fid += 1
-    state = {"model": model, "body": body, "garment": garment, "n_scan": p.frames.scan_points, "scan": p.frames.scan}
+    sheet_ids = set(np.linspace(0, len(jobs) - 1, min(8, len(jobs))).round().astype(int).tolist())
+    state = {
+        "model": model,
+        "body": body,
+        "garment": garment,
+        "n_scan": p.frames.scan_points,
+        "scan": p.frames.scan,
+        "sheet_ids": sheet_ids,
+    }
     (ctx.out_dir / "frames").mkdir()
     clearances = {}
     sheet_frames = {}
-    sheet_ids = set(np.linspace(0, len(jobs) - 1, min(8, len(jobs))).round().astype(int).tolist())
     sim: dict[str, Any] = {}
     try:
         if garment.mode == "simulated":  # cloth simulated through the sequences (pipeline.sources.demo.sim_stage)
             from pipeline.sources.demo.sim_stage import simulated_frames
 
-            results, sim = simulated_frames(ctx, state, jobs, records)
+            frames, sim = simulated_frames(ctx, state, jobs, records)
+            results = [_packed(fid_, arrays, sheet_ids) for fid_, arrays in frames]
         else:
+            from pipeline.sources.demo.clearance import load_kernels
+
+            load_kernels(ctx.status)  # here, once: the fork pool's workers inherit them
             labels = [f"frame {j[0]}" for j in jobs]
             results = ctx.map(_frame_job, jobs, _init_worker, (state,), labels=labels)
-        for fid_, arrays in results:
-            save_npz(frame_path(ctx.out_dir, fid_), **arrays)
-            clearances[fid_] = float(arrays["clearance"][0])
-            if fid_ in sheet_ids:
-                sheet_frames[fid_] = {k: arrays[k] for k in ("scan_vertices", "scan_faces", "scan_face_label")}
+        for fid_, blob, clearance, sheet in results:
+            atomic_write_bytes(frame_path(ctx.out_dir, fid_), blob)  # the bytes save_npz writes
+            clearances[fid_] = clearance
+            if sheet is not None:
+                sheet_frames[fid_] = sheet
     finally:
         _WORKER.clear()
     train = [r for r in records if r["split"] == "train"] or records

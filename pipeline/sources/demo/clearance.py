@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,6 +42,36 @@ def _warp_near() -> Any:
 
         _wp, _near_kernel = wp, near_kernel
     return _wp
+
+
+def load_kernels(status: Callable[[str], None] | None = None, quiet_s: float = 1.0) -> None:
+    """Load the frames' warp kernels (this module's and `pipeline.body.sdf`'s) in this process now, compiling them on
+    a machine's first run (~20 s of CPU): called before a fork pool starts, its workers inherit them instead of each
+    compiling its own copy on first use. `status` gets a line when loading takes longer than `quiet_s` (compiling)."""
+    import threading
+
+    from pipeline.body.sdf import sdf_kernels
+
+    wp = _warp_near()
+    modules = list({id(k.module): k.module for k in (_near_kernel, *sdf_kernels())}.values())
+    done, failed = threading.Event(), []
+
+    def load() -> None:
+        try:
+            for m in modules:
+                wp.load_module(m, device="cpu")
+        except BaseException as e:  # re-raised in the caller
+            failed.append(e)
+        finally:
+            done.set()
+
+    worker = threading.Thread(target=load, name="warp-kernels", daemon=True)
+    worker.start()
+    if not done.wait(quiet_s) and status is not None:
+        status("compiling warp's distance kernels (once per machine, ~20 s)")
+    worker.join()
+    if failed:
+        raise failed[0]
 
 
 def signed_distance_capped(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, cap: float) -> np.ndarray:
