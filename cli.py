@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import errno
-import json
 import os
 import re
 import sys
@@ -218,45 +217,14 @@ def subjects(
     ] = None,
 ) -> None:
     """List the subject manifests: id, source, garment, frames, split sizes (or --check one subject's files)."""
+    from commands.subjects import check_command, list_command
+
     if check is not None:
-        from commands.subjects import check_command
-
-        code = check_command(check, json_out, _console())
-        if code:
-            raise typer.Exit(code)
-        return
-    from pipeline.subject import all_subjects, manifests_dir
-
-    rows = []
-    for path, s in all_subjects():
-        if isinstance(s, Exception):
-            rows.append({"id": path.stem, "error": str(s)})
-            continue
-        rows.append(
-            {
-                "id": s.id,
-                "source": s.source,
-                "garment": s.garment.get("type", "-") if s.source == "demo" else "scan",
-                "frames": sum(q.frames for q in s.frames.sequences),
-                **s.splits(),
-            }
-        )
-    if json_out:
-        print(json.dumps(rows, indent=2))
-        return
-    from rich.table import Table
-
-    t = Table(title=f"subjects in {manifests_dir()}")
-    for c in ("id", "source", "garment", "frames", "train", "test"):
-        t.add_column(c)
-    for r in rows:
-        if "error" in r:
-            t.add_row(r["id"], f"[red]{r['error']}[/red]", "", "", "", "")
-        else:
-            t.add_row(*(str(r[c]) for c in ("id", "source", "garment", "frames", "train", "test")))
-    _console().print(t)
-    if any("error" in r for r in rows):
-        raise typer.Exit(1)
+        code = check_command(check, json_out, _console(), quiet=STATE.verbosity < 0)
+    else:
+        code = list_command(json_out, _console())
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command()

@@ -3,8 +3,9 @@ which shapes and counts, and the choices it will make (cut map source, canonical
 any work. Problems are collected (each a one-line message naming the file and field), not raised, so a user sees
 them all at once.
 
-Frames are checked from their npy headers only (no array is decompressed), except ``vtransf`` of the train frames,
-which picks the near-canonical frame exactly as the frames stage will.
+Every frame is read as the frames stage reads it (keys, dtypes, shapes, finiteness, the zip CRCs), so a frame the
+check passes is one preprocessing accepts; reading an npz is cheap next to preprocessing it. A bad input never stops
+the check: each part runs on whatever the others could read.
 """
 
 from __future__ import annotations
@@ -13,15 +14,20 @@ import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from pipeline.errors import FreeclothError
 from pipeline.sources.resynth.layout import FACES_MASK_FILE, SPLITS_READ, ResynthLayout, resolve_layout
 
-FRAME_FIELDS = ("body_verts", "vtransf", "scan_pc", "scan_n")
-MAX_LISTED = 5  # problems listed per kind of file; the rest are counted
+
+class Progress(Protocol):
+    """What the check reports while it reads the frames (a bar in ``freecloth subjects --check``)."""
+
+    def total(self, n: int) -> None: ...
+
+    def advance(self) -> None: ...
 
 
 @dataclass
@@ -71,65 +77,70 @@ def npz_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     return out
 
 
-def _frame_problem(path: Path, heads: dict[str, tuple[tuple[int, ...], np.dtype]], n_v: int | None) -> str | None:
-    for k in FRAME_FIELDS:
-        if k not in heads:
-            return f"{path}: missing key '{k}'"
-    v = heads["body_verts"][0]
-    if len(v) != 2 or v[1] != 3 or (n_v is not None and v[0] != n_v):
-        return f"{path}: body_verts: expected ({n_v or 'V'}, 3), got {v}"
-    t = heads["vtransf"][0]
-    if len(t) != 3 or t[0] != v[0] or t[1:] not in ((3, 3), (4, 4)):
-        return f"{path}: vtransf: expected ({v[0]}, 3, 3) or ({v[0]}, 4, 4), got {t}"
-    pc, nrm = heads["scan_pc"][0], heads["scan_n"][0]
-    if len(pc) != 2 or pc[1] != 3 or nrm != pc:
-        return f"{path}: scan_pc / scan_n: expected (S, 3) both, got {pc} / {nrm}"
-    return None
+def _frame_files(lay: ResynthLayout) -> dict[str, list[Path]]:
+    """{split: the frame files FreeCloth globs, sorted} for the splits that exist."""
+    out = {}
+    for split in SPLITS_READ:
+        d = lay.subject_dir / split
+        if d.is_dir():
+            out[split] = sorted(p for p in d.glob(f"{lay.subject}*.npz") if p.is_file())
+    return out
 
 
-def _check_frames(rep: CheckReport, lay: ResynthLayout, n_v: int | None) -> None:
-    from pipeline.sources.resynth.frames import frame_canonical_distance
+def _read_frame(path: Path, n_v: int | None) -> tuple[int, tuple[int, ...], float]:
+    """Read one frame exactly as the frames stage does (keys, dtypes, shapes, finiteness, every CRC): (scan points S,
+    vtransf block shape, its near-canonical distance). Raises FreeclothError naming the file and field."""
+    from pipeline.sources.resynth.frames import load_resynth_frame, rotation_distance
 
+    block = npz_headers(path).get("vtransf", ((), np.dtype(np.float32)))[0][1:]  # the header: (3, 3) or (4, 4)
+    try:
+        fr = load_resynth_frame(path, n_vertices=n_v)
+    except FreeclothError:
+        raise
+    except Exception as e:  # a damaged file may fail in ways the reader does not name: still this file's problem
+        raise FreeclothError(f"{path}: unreadable ({type(e).__name__}: {' '.join(str(e).split())[:200]})") from None
+    return len(fr.scan_points), tuple(block), rotation_distance(fr.rotations)
+
+
+def _check_frames(rep: CheckReport, lay: ResynthLayout, n_v: int | None, progress: Progress | None) -> None:
     subject = lay.subject
+    files = _frame_files(lay)
+    if progress is not None:
+        progress.total(sum(len(f) for f in files.values()))
     best: tuple[float, str] | None = None
     for split in SPLITS_READ:
         d = lay.subject_dir / split
-        if not d.is_dir():
+        if split not in files:
             rep.add(f"frames/{split}", "error", f"{d}: split folder not found")
             continue
-        files = sorted(p for p in d.glob(f"{subject}*.npz") if p.is_file())
         other = [p for p in d.glob("*.npz") if not p.name.startswith(subject)]
         problems, scan_sizes, vt_shapes = [], set(), set()
-        for p in files:
+        for p in files[split]:
             try:
-                heads = npz_headers(p)
+                n_s, block, dist = _read_frame(p, n_v)
             except FreeclothError as e:
                 problems.append(str(e))
                 continue
-            msg = _frame_problem(p, heads, n_v)
-            if msg:
-                problems.append(msg)
-                continue
-            scan_sizes.add(heads["scan_pc"][0][0])
-            vt_shapes.add(heads["vtransf"][0][1:])
-            if split == "train":
-                dist = frame_canonical_distance(p, n_v)
-                if best is None or dist < best[0]:
-                    best = (dist, p.name)
-        if not files:
+            finally:
+                if progress is not None:
+                    progress.advance()
+            scan_sizes.add(n_s)
+            vt_shapes.add(block)
+            if split == "train" and (best is None or dist < best[0]):
+                best = (dist, p.name)
+        if not files[split]:
             rep.add(f"frames/{split}", "error", f"{d}: no {subject}*.npz frame files")
             continue
         sizes = f"S = {min(scan_sizes)}" + (f"..{max(scan_sizes)}" if len(scan_sizes) > 1 else "") if scan_sizes else ""
         vts = "/".join(f"(V, {a}, {b})" for a, b in sorted(vt_shapes))
+        n_ok = len(files[split]) - len(problems)
         rep.add(
             f"frames/{split}",
             "ok" if not problems else "error",
-            f"{len(files)} files in {d}; scan_pc {sizes}; vtransf {vts}",
+            f"{len(files[split])} files in {d} ({n_ok} readable); scan_pc {sizes}; vtransf {vts}",
         )
-        for msg in problems[:MAX_LISTED]:
+        for msg in problems:  # every one: the user fixes them all in one go
             rep.add(f"frames/{split}", "error", msg)
-        if len(problems) > MAX_LISTED:
-            rep.add(f"frames/{split}", "error", f"... and {len(problems) - MAX_LISTED} more bad frame files")
         if other:
             rep.add(f"frames/{split}", "warn", f"{len(other)} .npz not named {subject}*.npz: not read (as FreeCloth)")
     for split in lay.extra_splits:
@@ -147,9 +158,9 @@ def _guard(rep: CheckReport, item: str, fn: Callable[[], Any]) -> Any:
         return None
 
 
-def check_resynth(subject: Any) -> CheckReport:
+def check_resynth(subject: Any, progress: Progress | None = None) -> CheckReport:
     """Check a ReSynth subject's files (see the module docstring). subject: a validated ``pipeline.subject.Subject``
-    with source 'resynth'."""
+    with source 'resynth'; progress: told the number of frame files, then each one read."""
     from pipeline.sources.resynth.layout import find_uv_files
 
     spec, body = subject.resynth, subject.body
@@ -162,17 +173,18 @@ def check_resynth(subject: Any) -> CheckReport:
     model = _guard(rep, "SMPL-X model", lambda: _check_model(rep, body.model_path))
     n_v = model.n_vertices if model is not None else None
     if lay is not None:
-        _check_frames(rep, lay, n_v)
+        _check_frames(rep, lay, n_v, progress)
     uv_files = _guard(rep, "UV assets", lambda: find_uv_files(spec.uv_assets, body.uv_resolution))
     uv = (
         _guard(rep, "UV assets", lambda: _check_uv(rep, spec.uv_assets, body.uv_resolution, model))
         if uv_files
         else None
     )
+    canonical = None
     if lay is not None:
-        _check_canonical(rep, lay, spec.canonical, model)
+        canonical = _check_canonical(rep, lay, spec.canonical, model)
         _check_cut_map(rep, lay, subject, uv)
-    _check_choices(rep, subject, lay, model, uv)
+    _check_choices(rep, subject, model, uv, canonical)
     return rep
 
 
@@ -229,9 +241,11 @@ def _note_face_parts(rep: CheckReport, uv: Any) -> None:
     rep.add("face parts", "warn", f"{path}: not read; its head/hand/feet faces hold {total} body points ({detail})")
 
 
-def _check_canonical(rep: CheckReport, lay: ResynthLayout, canonical: str, model: Any) -> None:
+def _check_canonical(rep: CheckReport, lay: ResynthLayout, canonical: str, model: Any) -> np.ndarray | None:
+    """The canonical body's vertices when they read (the template's for 'template'), else None (reported)."""
     from pipeline.body.smplx import load_obj_vertices
 
+    v = None
     if lay.minimal_body is not None:
         v = _guard(
             rep, "canonical body", lambda: load_obj_vertices(lay.minimal_body, model.n_vertices if model else None)
@@ -241,8 +255,10 @@ def _check_canonical(rep: CheckReport, lay: ResynthLayout, canonical: str, model
     path = _guard(rep, "canonical body", lambda: lay.canonical_body(canonical))  # type: ignore[arg-type]
     if canonical == "template":
         rep.choices["canonical body"] = "SMPL-X v_template [resynth.canonical: template]"
-    elif path is not None:
+        return model.v_template if model is not None else None
+    if path is not None:
         rep.choices["canonical body"] = f"{path} [resynth.canonical: subject]"
+    return v
 
 
 def _check_cut_map(rep: CheckReport, lay: ResynthLayout, subject: Any, uv: Any) -> None:
@@ -265,10 +281,9 @@ def _check_cut_map(rep: CheckReport, lay: ResynthLayout, subject: Any, uv: Any) 
         rep.add("faces mask", "warn", f"{fm[0]}: not read (FreeCloth uses it only for uv_resample at test time)")
 
 
-def _check_choices(rep: CheckReport, subject: Any, lay: ResynthLayout | None, model: Any, uv: Any) -> None:
+def _check_choices(rep: CheckReport, subject: Any, model: Any, uv: Any, canonical: np.ndarray | None) -> None:
     from pipeline.body.parts import point_parts
     from pipeline.body.points import point_normals
-    from pipeline.body.smplx import load_obj_vertices
     from pipeline.dag import resynth_cutmap_source
 
     source = _guard(rep, "cut map", lambda: resynth_cutmap_source(subject))
@@ -285,15 +300,16 @@ def _check_choices(rep: CheckReport, subject: Any, lay: ResynthLayout | None, mo
     )
     rule = spec.part_rule
     rule_text = f"{rule} [resynth.part_rule: skirt | dominant]"
-    if model is not None and uv is not None:
-        obj = lay.minimal_body if (lay is not None and spec.canonical == "subject") else None
-        verts = load_obj_vertices(obj, model.n_vertices) if obj is not None else model.v_template
-        fn = point_normals(verts, uv.faces, uv.points, "face").astype(np.float64)
-        vn = point_normals(verts, uv.faces, uv.points, "vertex").astype(np.float64)
+    if canonical is not None and uv is not None and int(uv.faces.max()) < len(canonical):
+        fn = point_normals(canonical, uv.faces, uv.points, "face").astype(np.float64)
+        vn = point_normals(canonical, uv.faces, uv.points, "vertex").astype(np.float64)
         ang = np.degrees(np.arccos(np.clip((fn * vn).sum(axis=1), -1.0, 1.0)))
         p95 = np.percentile(ang, 95)
         text += f"; face vs vertex normals at the body points: mean {ang.mean():.1f}, p95 {p95:.1f}, "
         text += f"max {ang.max():.1f} deg"
+    else:
+        text += "; face vs vertex normals not measured (the canonical body or the UV assets did not read)"
+    if model is not None and uv is not None:
         pts = {
             r: point_parts(model.vertex_parts(r), uv.faces, uv.points.face, uv.points.bary)
             for r in ("skirt", "dominant")
