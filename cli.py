@@ -55,8 +55,10 @@ def _main(
 
 
 def _cache() -> Any:
+    from pipeline.dag import use_hash_memo
     from pipeline.engine.cache import Cache
 
+    use_hash_memo(STATE.cache_dir)  # user files' hashes, remembered across commands (keys stay content)
     return Cache(STATE.cache_dir)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import shutil
 from pathlib import Path
 from typing import Any
@@ -37,20 +38,30 @@ def cutmap_command(
     stats = art.manifest.get("stats", {})
     counts = stats.get("counts", {})
     total = sum(counts.values()) or 1
-    console.print(f"cut map of {subject.id} ({results['segment'].artifact.manifest['params']['backend']} segmenter):")
+    say = functools.partial(console.print, markup=False, highlight=False)  # ids and paths are user text
+    backend = results["segment"].artifact.manifest["params"]["backend"]
+    if stats.get("source") == "official":  # ReSynth: FreeCloth's labels, ours only scored against them
+        say(f"cut map of {subject.id} (official: FreeCloth's {stats.get('cut_map_file')}; {stats.get('source_why')}):")
+    elif stats.get("source") == "ours":
+        say(f"cut map of {subject.id} (ours, {backend} segmenter; {stats.get('source_why')}):")
+    else:
+        say(f"cut map of {subject.id} ({backend} segmenter):")
     for i, name in enumerate(LABEL_NAMES):
         n = counts.get(str(i), 0)
-        console.print(f"  {i} {name:<10} {n:6d} body points ({100 * n / total:5.1f} %)")
+        say(f"  {i} {name:<10} {n:6d} body points ({100 * n / total:5.1f} %)")
     acc = stats.get("accuracy")
     if acc:
-        console.print(
-            f"  vs ground truth: IoU generated {acc['iou_generated']:.3f}, IoU unclothed {acc['iou_unclothed']:.3f}, "
-            f"IoU deformed {acc['iou_deformed']:.3f}, accuracy {acc['accuracy']:.3f}"
+        against = "ours vs the official map" if stats.get("source") else "vs ground truth"
+        say(
+            f"  {against}: IoU generated {acc['iou_generated']:.3f}, IoU unclothed {acc['iou_unclothed']:.3f}, "
+            f"IoU deformed {acc['iou_deformed']:.3f}, accuracy {acc['accuracy']:.3f} ({backend} segmenter)"
         )
+    if stats.get("frame_file"):
+        say(f"  cut-map frame: {stats['frame']} ({stats['frame_file']})")
     if viz:
         png = art.file("cutmap.png")
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(png, out)
             png = out
-        console.print(f"cut-map PNG: {png}")
+        say(f"cut-map PNG: {png}")

@@ -49,21 +49,25 @@ def gc_command(cache: Cache, dry_run: bool, keep: list[str], json_out: bool, con
     if json_out:
         print(json.dumps(_json(plan, res), indent=2))
         return 0
+    from rich.markup import escape
+
     for w in plan.warnings:
-        console.print(f"[yellow]warning[/yellow] {w}")
+        console.print(f"[yellow]warning[/yellow] {escape(w)}")
     if plan.remove:
         from rich.table import Table
 
-        t = Table(title=("would remove" if dry_run else "removed") + f" from {cache.root}")
+        t = Table(title=escape(("would remove" if dry_run else "removed") + f" from {cache.root}"))
         for c in ("subject", "stage", "key", "size", "why"):
             t.add_column(c)
         busy = {v.entry.key for v in res.in_use} if res else set()
         for v in plan.remove:
-            why = v.reason + (" [yellow](in use by another process: kept)[/yellow]" if v.entry.key in busy else "")
-            t.add_row(str(v.entry.subject), v.entry.stage, v.entry.key[:12], _size(v.size), why)
+            why = escape(v.reason) + (
+                " [yellow](in use by another process: kept)[/yellow]" if v.entry.key in busy else ""
+            )
+            t.add_row(escape(str(v.entry.subject)), v.entry.stage, v.entry.key[:12], _size(v.size), why)
         console.print(t)
     for p, s in plan.tmp:
-        console.print(f"{'would remove' if dry_run else 'removed'} stale temp {p.name} ({_size(s)})")
+        console.print(f"{'would remove' if dry_run else 'removed'} stale temp {p.name} ({_size(s)})", markup=False)
     kept = f"kept {len(plan.kept)} artifact(s), {_size(plan.kept_size)}"
     if res is None:
         console.print(f"dry run: would free {_size(plan.freeable)}; {kept}")

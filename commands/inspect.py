@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any
+
+from rich.text import Text
 
 from pipeline.engine.cache import Artifact, Cache, verify
 from pipeline.engine.manifest import orphans
@@ -119,9 +122,9 @@ def verify_command(cache: Cache, target: str | None, json_out: bool, console: An
         print(json.dumps({"checked": len(arts), "problems": bad, "cache": extra}, indent=2))
     else:
         for line in [line for v in bad.values() for line in v]:
-            console.print(f"[red]changed[/red] {line}", highlight=False)
+            console.print(Text.assemble(("changed", "red"), " ", line), highlight=False)
         for line in extra:
-            console.print(f"[red]problem[/red] {line}", highlight=False)
+            console.print(Text.assemble(("problem", "red"), " ", line), highlight=False)
         verdict = (
             "all intact"
             if not (bad or extra)
@@ -148,13 +151,19 @@ def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out:
             return 0
         from rich.table import Table
 
-        t = Table(title=f"artifacts in {cache.root}")
+        t = Table(title=Text(f"artifacts in {cache.root}"))
         for c in ("subject", "stage", "key", "size", "files", "created"):
             t.add_column(c)
         for r in rows:
-            t.add_row(
-                str(r["subject"]), r["stage"], r["key"][:12], _size(r["size"]), str(r["files"]), str(r["created_at"])
+            cells = (
+                str(r["subject"]),
+                r["stage"],
+                r["key"][:12],
+                _size(r["size"]),
+                str(r["files"]),
+                str(r["created_at"]),
             )
+            t.add_row(*(Text(c) for c in cells))
         console.print(t)
         return 0
     infos = [{**summary(a), **details(a)} for a in arts]
@@ -168,27 +177,31 @@ def inspect_command(cache: Cache, target: str | None, do_verify: bool, json_out:
         return 0
     for info in infos:
         m = info["manifest"]
-        console.rule(f"{info['stage']} {info['key'][:12]}  ({info['subject']})")
-        console.print(f"path: {info['path']}")
-        console.print(
+        # every line carries user text (paths, params, notes like '[resynth.canonical: subject]'): never markup
+        say = functools.partial(console.print, markup=False, highlight=False)
+        console.rule(Text(f"{info['stage']} {info['key'][:12]}  ({info['subject']})"))
+        say(f"path: {info['path']}")
+        say(
             f"size: {_size(info['size'])} in {info['files']} files; built in {m.get('wall_seconds')} s "
             f"at {m.get('created_at')}"
         )
-        console.print(f"params: {json.dumps(m.get('params'), sort_keys=True)}")
+        say(f"params: {json.dumps(m.get('params'), sort_keys=True)}")
         ins = ", ".join(f"{n}={v['key'][:12]}" for n, v in m.get("inputs", {}).items()) or "-"
-        console.print(f"inputs: {ins}")
+        say(f"inputs: {ins}")
         if m.get("stats"):
-            console.print(f"stats: {json.dumps(m['stats'], sort_keys=True)}")
+            say(f"stats: {json.dumps(m['stats'], sort_keys=True)}")
+        for note in m.get("stats", {}).get("notes", []):  # the choices a stage made, one per line (ReSynth)
+            say(f"note: {note}")
         for rel, pq_info in info["parquet"].items():
             if "error" in pq_info:
-                console.print(f"[red]{pq_info['error']}[/red]")
+                say(pq_info["error"], style="red")
                 continue
-            console.print(f"parquet {rel}: {pq_info['rows']} rows in {pq_info['row_groups']} row groups")
+            say(f"parquet {rel}: {pq_info['rows']} rows in {pq_info['row_groups']} row groups")
         first = next((v for v in info["parquet"].values() if "schema" in v), None)
         if first is not None:  # none when every Parquet file is unreadable (each error is printed above)
-            console.print("schema:\n" + first["schema"])
+            say("schema:\n" + first["schema"])
         for rel, wh in info["images"].items():
-            console.print(f"image {rel}: {wh[0]}x{wh[1]}" if wh else f"image {rel}: not a PNG")
+            say(f"image {rel}: {wh[0]}x{wh[1]}" if wh else f"image {rel}: not a PNG")
         print_lineage(info["lineage"], console)
     return 0
 
@@ -201,11 +214,11 @@ def print_lineage(lin: dict[str, Any], console: Any) -> None:
 
     def add(tree: Any, node: dict[str, Any], children: str) -> None:
         if "run" in node:
-            tree.add(f"run {node['run']} ({node['path']})")
+            tree.add(Text(f"run {node['run']} ({node['path']})"))
             return
-        label = f"{node['stage']} {node['key'][:12]}" + (f" ({node['subject']})" if node.get("subject") else "")
+        label = Text(f"{node['stage']} {node['key'][:12]}" + (f" ({node['subject']})" if node.get("subject") else ""))
         if not node.get("present", True):
-            label += " [red]not in the cache[/red]"
+            label.append(" not in the cache", style="red")
         if node["key"] in seen and node.get(children):
             tree.add(label + " …")
             return

@@ -46,27 +46,29 @@ def status_command(cache: Cache, target: str | None, json_out: bool, console: An
     if json_out:
         print(json.dumps({"up_to_date": not bad, "stages": rows}, indent=2))
         return 1 if bad else 0
+    from rich.markup import escape
     from rich.table import Table
 
-    t = Table(title=f"status of {target or 'all'} in {cache.root}")
+    t = Table(title=escape(f"status of {target or 'all'} in {cache.root}"))
     for c in ("subject", "stage", "state", "key", "why"):
         t.add_column(c, overflow="fold")
     for r in rows:
         state = f"[{COLORS[r['state']]}]{r['state']}[/]"
         if r["state"] == "error":
-            t.add_row(r["subject"], "-", state, "-", r["error"])
+            t.add_row(escape(r["subject"]), "-", state, "-", escape(r["error"]))
             continue
         why = ""
         if r["state"] == "stale":
             why = f"was {r['stale_key'][:12]}: " + "; ".join(c["text"] for c in r["why"])
-        t.add_row(r["subject"], r["stage"], state, r["key"][:12], why)
+        t.add_row(escape(r["subject"]), r["stage"], state, r["key"][:12], escape(why))
     console.print(t)
     if not rows:
         console.print("no subjects")
     elif bad:
         subjects = sorted({r["subject"] for r in bad})
         console.print(
-            f"{len(bad)} stage(s) not up to date: run `freecloth preprocess subject ID` for {', '.join(subjects)}"
+            f"{len(bad)} stage(s) not up to date: run `freecloth preprocess subject ID` for {', '.join(subjects)}",
+            markup=False,
         )
     else:
         console.print("everything is up to date")

@@ -33,12 +33,15 @@ class FramesStageParams(_P):
     garment: dict[str, Any]
     frames: FramesSpec
     resynth: ResynthSpec | None = None
-    files_fingerprint: str | None = None  # ReSynth frame files: names, sizes and mtimes
+    files_fingerprint: str | None = None  # ReSynth: the content of the frame files read (see `_frames_params`)
 
 
-# Version of the ReSynth readers (pipeline.sources.resynth): bump when they change what body / frames / cutmap write
-# for ReSynth subjects. It enters only the ReSynth stages' params (the subclasses below), never the demo keys.
+# Versions of the ReSynth readers (pipeline.sources.resynth), one per stage: bump one when its stage writes other bytes
+# for ReSynth subjects from the same inputs. They enter only the ReSynth stages' params (the subclasses below), never
+# the demo keys. frames 3: no cut map in the frames (the cutmap stage reads cut_map.pkl); cutmap 3: it does.
 RESYNTH_READER = "2"
+RESYNTH_FRAMES_READER = "3"
+RESYNTH_CUTMAP_READER = "3"
 
 
 class ResynthBodyStageParams(BodyStageParams):
@@ -46,7 +49,7 @@ class ResynthBodyStageParams(BodyStageParams):
 
 
 class ResynthFramesStageParams(FramesStageParams):
-    reader: str = RESYNTH_READER
+    reader: str = RESYNTH_FRAMES_READER
 
 
 class SegmentStageParams(_P):
@@ -67,26 +70,62 @@ class SegmentStageParams(_P):
         return None
 
 
-_SHA_CACHE: dict[tuple[str, int, int], str] = {}
+# Content hashes of user files, remembered per (path, device, inode, size, mtime, ctime): any write changes the
+# ctime, which no user tool can set back, so a remembered hash is the file's content hash; a bare `touch` only costs
+# a re-hash (the key, being content, stays). `use_hash_memo` keeps them across processes.
+_SHA_CACHE: dict[str, list[Any]] = {}
+_MEMO: dict[str, Any] = {"path": None, "dirty": False}
+HASH_MEMO_FILE = "file-hashes.json"
+
+
+def use_hash_memo(cache_root: Path) -> None:
+    """Remember file hashes in ``<cache_root>/file-hashes.json`` (outside artifacts/: no artifact, never gc'd), so a
+    ReSynth subject's thousands of frame files are hashed once, not at every plan."""
+    import json
+
+    path = Path(cache_root) / HASH_MEMO_FILE
+    if _MEMO["path"] == path:
+        return
+    _MEMO["path"] = path
+    try:
+        stored = json.loads(path.read_text())
+        _SHA_CACHE.update({k: v for k, v in stored.items() if isinstance(v, list) and len(v) == 6})
+    except (OSError, ValueError, AttributeError):  # absent or damaged: only a memo
+        pass
+
+
+def _save_hash_memo() -> None:
+    if _MEMO["path"] is None or not _MEMO["dirty"]:
+        return
+    from pipeline.engine.io import write_json
+
+    try:
+        write_json(_MEMO["path"], _SHA_CACHE)
+        _MEMO["dirty"] = False
+    except OSError:  # a read-only cache still plans; the hashes are recomputed next time
+        pass
 
 
 def _file_sha(p: Path) -> str:
-    """sha256 of a user-supplied input file (cached per path, size and mtime); a missing or unreadable file is a
-    one-line FreeclothError naming it (plan time, before any work)."""
+    """sha256 of a user-supplied input file's content (remembered, see `_SHA_CACHE`); a missing or unreadable file is
+    a one-line FreeclothError naming it (plan time, before any work)."""
     try:
         st = p.stat()
-        k = (str(p.resolve()), st.st_size, st.st_mtime_ns)
-        if k not in _SHA_CACHE:
+        name = str(p.resolve())
+        ident = [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+        known = _SHA_CACHE.get(name)
+        if known is None or known[:5] != ident:
             h = hashlib.sha256()
             with open(p, "rb") as f:
                 while b := f.read(1 << 22):
                     h.update(b)
-            _SHA_CACHE[k] = h.hexdigest()
+            _SHA_CACHE[name] = [*ident, h.hexdigest()]
+            _MEMO["dirty"] = True
     except OSError as e:
         from pipeline.errors import FreeclothError
 
         raise FreeclothError(f"{p}: {(e.strerror or 'unreadable').lower()}") from None
-    return _SHA_CACHE[k]
+    return str(_SHA_CACHE[name][5])
 
 
 def segment_params(s: Subject) -> SegmentStageParams:
@@ -127,10 +166,12 @@ def _body_params(s: Subject) -> BodyStageParams:
     obj = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map).canonical_body(s.resynth.canonical)
     if obj is not None:
         files["minimal_body_shape"] = _file_sha(obj)
-    if s.body.model_path is not None:
-        mp = Path(s.body.model_path)
-        for p in sorted(mp.rglob("*.npz")) if mp.is_dir() else [mp]:
-            files[f"model/{p.name}"] = _file_sha(p)
+    if s.body.model_path is not None:  # the one npz the body stage reads, not its neighbours
+        from pipeline.body.smplx import smplx_model_file
+
+        mf = smplx_model_file(s.body.model_path)
+        files[f"model/{mf.name}"] = _file_sha(mf)
+    _save_hash_memo()
     return ResynthBodyStageParams(source=s.source, body=s.body, resynth=s.resynth, files_sha256=files)
 
 
@@ -138,15 +179,14 @@ def _frames_params(s: Subject) -> FramesStageParams:
     if s.source == "demo":
         return FramesStageParams(source="demo", garment=s.garment_spec().model_dump(mode="json"), frames=s.frames)
     assert s.resynth is not None
-    from pipeline.sources.resynth.layout import resolve_layout
+    from pipeline.sources.resynth.frames import list_resynth_frames
 
-    lay = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map)
+    # exactly the files the stage reads (train/ and test/ <subject>*.npz; not val/, not other names), by content: a
+    # touched, copied or moved-with-the-root file keeps the key; the cut map is the cutmap stage's input
     h = hashlib.sha256()
-    for p in sorted(lay.subject_dir.rglob("*.npz")):
-        st = p.stat()
-        h.update(f"{p.relative_to(s.resynth.root)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
-    if lay.cut_map is not None:
-        h.update(_file_sha(lay.cut_map).encode())
+    for ref in list_resynth_frames(s.resynth.root, s.resynth.subject):
+        h.update(f"{ref.path.relative_to(s.resynth.root).as_posix()}|{_file_sha(ref.path)}\n".encode())
+    _save_hash_memo()
     return ResynthFramesStageParams(
         source="resynth", garment={}, frames=s.frames, resynth=s.resynth, files_fingerprint=h.hexdigest()
     )
@@ -162,10 +202,20 @@ class CutmapStageParams(_P):
 
 class ResynthCutmapStageParams(CutmapStageParams):
     source: Literal["ours", "official"]  # which cut map the artifact holds (stages.cutmap.source, resolved)
-    reader: str = RESYNTH_READER
+    cut_map_sha256: str | None = None  # FreeCloth's cut_map.pkl, read by this stage (trains, or scores ours)
+    reader: str = RESYNTH_CUTMAP_READER
 
 
-def resynth_cutmap_source(s: Subject) -> Literal["ours", "official"]:
+class CutmapChoice(BaseModel):
+    """How a ReSynth subject's cut map source was chosen. source: 'ours' | 'official'; why: one line for the user;
+    cut_map: FreeCloth's cut_map.pkl when found (named in resynth.cut_map or beside the subject folders)."""
+
+    source: Literal["ours", "official"]
+    why: str
+    cut_map: Path | None
+
+
+def resynth_cutmap_choice(s: Subject) -> CutmapChoice:
     """stages.cutmap.source of a ReSynth subject: as written, else 'official' when FreeCloth's cut_map.pkl is there
     (what a FreeCloth user expects), else 'ours'. 'official' without the file is an error naming the paths searched."""
     from pipeline.errors import ManifestError
@@ -174,17 +224,29 @@ def resynth_cutmap_source(s: Subject) -> Literal["ours", "official"]:
     assert s.resynth is not None
     lay = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map)
     choice = s.cutmap_source()
+    searched = ", ".join(str(p) for p in lay.cut_map_searched)
     if choice == "official" and lay.cut_map is None:
-        searched = ", ".join(str(p) for p in lay.cut_map_searched)
         raise ManifestError(f"{s.id}: stages.cutmap.source: 'official' needs cut_map.pkl (searched: {searched})")
-    return choice or ("official" if lay.cut_map is not None else "ours")
+    if choice is not None:
+        return CutmapChoice(source=choice, why="as written in the manifest", cut_map=lay.cut_map)
+    if lay.cut_map is not None:
+        return CutmapChoice(source="official", why=f"default: {lay.cut_map} is there", cut_map=lay.cut_map)
+    return CutmapChoice(source="ours", why=f"default: no cut_map.pkl found (searched: {searched})", cut_map=None)
+
+
+def resynth_cutmap_source(s: Subject) -> Literal["ours", "official"]:
+    """`resynth_cutmap_choice`'s source."""
+    return resynth_cutmap_choice(s).source
 
 
 def _cutmap_params(s: Subject) -> CutmapStageParams:
     cutmap = s.stage_models()["stages.cutmap"].model_dump(mode="json")
     if s.source != "resynth":
         return CutmapStageParams(cutmap=cutmap)
-    return ResynthCutmapStageParams(cutmap=cutmap, source=resynth_cutmap_source(s))
+    c = resynth_cutmap_choice(s)
+    sha = _file_sha(c.cut_map) if c.cut_map is not None else None
+    _save_hash_memo()
+    return ResynthCutmapStageParams(cutmap=cutmap, source=c.source, cut_map_sha256=sha)
 
 
 class ShardStageParams(ShardParams):

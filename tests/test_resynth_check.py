@@ -147,3 +147,104 @@ def test_subjects_lists_resynth_frame_counts(fakes: dict[str, Any], tmp_path: Pa
     out = _cli("subjects", cache=tmp_path / "c", manifests=mdir)
     line = next(ln for ln in out.stdout.splitlines() if "rs-count" in ln)
     assert line.split("│")[4].strip() == str(n["train"] + n["test"]) and "nowhere" in out.stdout
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Items 9 and 10: keys follow the content of the files read
+
+
+def _keys(subject: Any) -> dict[str, str]:
+    from pipeline.dag import PIPELINE
+
+    return {p.stage.name: p.key for p in PIPELINE.plan(subject, ["shards"])}
+
+
+def test_keys_follow_the_content_of_what_is_read(fakes: dict[str, Any], tmp_path: Path) -> None:
+    import pickle
+
+    import pyarrow.parquet as pq
+
+    from pipeline.dag import PIPELINE, use_hash_memo
+    from pipeline.engine.cache import Cache
+    from pipeline.engine.io import load_npz
+
+    root, assets = write_freecloth_layout(fakes, tmp_path)
+    md = fakes["model_dir"]
+    subject = load_subject(_manifest(tmp_path, "rs-keys", root, assets, md))
+    use_hash_memo(tmp_path / "cache")
+    cache = Cache(tmp_path / "cache")
+    base = _keys(subject)
+    files = PIPELINE.plan(subject, ["body"])[0].params.files_sha256
+    assert sorted(files) == ["minimal_body_shape", "model/SMPLX_NEUTRAL.npz", "uv_assets/uv_bary", "uv_assets/uv_mask"]
+    # item 9: another model file beside the one read changes nothing
+    np.savez(md / "SMPLH_FEMALE.npz", v_template=np.zeros((3, 3)))
+    np.savez(md / "smplx" / "SMPLX_MALE.npz", v_template=np.zeros((3, 3)))
+    assert _keys(subject) == base
+    # item 10: files that are not read (val/, other names) and a bare mtime change leave every key
+    frame = sorted((root / SUBJECT / "train").glob("*.npz"))[0]
+    (root / SUBJECT / "val").mkdir()
+    shutil.copyfile(frame, root / SUBJECT / "val" / frame.name)
+    shutil.copyfile(frame, root / SUBJECT / "train" / "other_subject.000001.npz")
+    res = PIPELINE.run(subject, cache, ["shards"])
+    os.utime(frame, ns=(1, 1))
+    assert _keys(subject) == base
+    assert all(r.status == "cached" for r in PIPELINE.run(subject, cache, ["shards"]).values())
+    memo = json.loads((tmp_path / "cache" / "file-hashes.json").read_text())
+    assert memo[str(frame.resolve())][3] == 1  # the memo follows the new mtime, the key did not
+    # editing cut_map.pkl stales the cut map and what follows only
+    labels = fakes["labels"].copy()
+    labels[:25] = 2 - labels[:25]
+    assert np.any(labels != fakes["labels"])
+    with open(root / "cut_map.pkl", "wb") as fh:
+        pickle.dump({SUBJECT: labels}, fh)
+    new = _keys(subject)
+    changed = {k for k in base if new[k] != base[k]}
+    assert changed == {"cutmap", "shards"}
+    res = PIPELINE.run(subject, cache, ["shards"])
+    assert [n for n, r in res.items() if r.status == "ran"] == ["cutmap", "shards"]
+    np.testing.assert_array_equal(load_npz(res["cutmap"].artifact.file("cutmap.npz"))["labels"], labels)
+    # the shards' gt_label column is the edited official map, in every frame (independent: read the Parquet back)
+    n = len(labels)
+    for p in sorted(res["shards"].artifact.path.glob("*/body-*.parquet")):
+        t = pq.read_table(p, columns=["frame", "gt_label"])
+        gt = np.asarray(t.column("gt_label").to_numpy(), dtype=np.int64).reshape(-1, n)
+        assert np.all(gt == labels[None])
+    # a frame's content is read: changing it stales the frames and everything after them, not the body
+    z = dict(np.load(frame))
+    z["scan_pc"] = z["scan_pc"] + 1e-3
+    np.savez(frame, **z)
+    after = _keys(subject)
+    assert after["body"] == new["body"] and all(after[k] != new[k] for k in ("frames", "render", "cutmap", "shards"))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Items 4-6: what `cutmap` and `inspect` print and what the cutmap artifact records
+
+
+def test_cutmap_and_inspect_print_the_choices(fakes: dict[str, Any], tmp_path: Path) -> None:
+    root, assets = write_freecloth_layout(fakes, tmp_path / "with")
+    bare, bare_assets = write_freecloth_layout(fakes, tmp_path / "without", cut_map=False)
+    cache = tmp_path / "cache"
+    off = _manifest(tmp_path, "rs-off", root, assets, fakes["model_dir"])
+    ours = _manifest(tmp_path, "rs-ours", bare, bare_assets, fakes["model_dir"])
+    wide = {"COLUMNS": "400"}
+    os.environ.update(wide)
+    try:
+        out = _cli("cutmap", str(off), cache=cache)
+        assert out.returncode == 0, out.stderr
+        assert f"(official: FreeCloth's {root / 'cut_map.pkl'}; default: {root / 'cut_map.pkl'} is there)" in out.stdout
+        frame = f"{SUBJECT}/train/{SUBJECT}.96_seq_train.000002.npz"
+        assert f"cut-map frame: 1 ({frame})" in out.stdout and "ours vs the official map: IoU generated" in out.stdout
+        out = _cli("cutmap", str(ours), cache=cache)
+        assert out.returncode == 0, out.stderr
+        searched = f"searched: {bare / 'cut_map.pkl'}"
+        assert "(ours, geometric segmenter; default: no cut_map.pkl found (" + searched in out.stdout
+        # rich markup must not eat the bracketed manifest keys of the notes
+        body = _cli("inspect", "rs-off/body", cache=cache).stdout
+        assert "[resynth.canonical: subject]" in body and "[resynth.part_rule]" in body
+        cut = _cli("inspect", "rs-ours/cutmap", cache=cache).stdout
+        assert "note: cut map: ours, computed by freecloth from the geometric segment masks" in cut
+        assert f"({searched})) [stages.cutmap.source]" in cut
+    finally:
+        for k in wide:
+            os.environ.pop(k)

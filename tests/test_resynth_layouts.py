@@ -324,9 +324,13 @@ def test_cutmap_source_official_by_default(fakes: dict[str, Any], tmp_path: Path
             assert st["accuracy"][k] == pytest.approx(val, abs=1e-4)
         assert any(f"generated {iou['iou_generated']:.3f}" in n for n in st["notes"])
     assert st_o["ours_counts"] == {str(k): int((lab_u == k).sum()) for k in range(3)}
-    # the cut map file is found beside the subject folder: the frames stage reads it and says so
-    assert res_o["frames"].artifact.manifest["stats"]["cut_map"] == str(root / "cut_map.pkl")
+    # the cut map file is found beside the subject folder: the cutmap stage reads it and says so
+    assert st_o["cut_map_file"] == st_u["cut_map_file"] == str(root / "cut_map.pkl")
+    assert st_o["source_why"] == f"default: {root / 'cut_map.pkl'} is there"
+    assert st_u["source_why"] == "as written in the manifest"
     assert res_o["frames"].artifact.manifest["stats"]["canonical_frame"] == 1  # the best train frame
+    name = f"{SUBJECT}/train/{SUBJECT}.96_seq_train.000002.npz"
+    assert st_o["frame_file"] == res_o["frames"].artifact.manifest["stats"]["canonical_frame_file"] == name
     # item 5: evaluation of these shards picks the official pinhole camera although the loader made them Z up
     from model.eval.plan import camera_kind, up_axis_of
     from pipeline.readers import shards_source

@@ -337,6 +337,7 @@ def run_cutmap(ctx: StageContext) -> dict[str, Any]:
     from pipeline.stages.body import load_body
     from pipeline.stages.cutmap import CutmapParams, compute_cutmap, cutmap_accuracy, cutmap_arrays
     from pipeline.stages.cutmap_viz import cutmap_viz
+    from pipeline.stages.frames import frames_index
     from pipeline.stages.render import canonical_frame, load_views
     from pipeline.stages.segment import load_masks
 
@@ -348,18 +349,36 @@ def run_cutmap(ctx: StageContext) -> dict[str, Any]:
     ours = result["labels"]
     gt = frame["bp_gt_label"]
     source = getattr(ctx.params, "source", None)  # ReSynth: 'ours' | 'official' (stages.cutmap.source); demo: None
+    extra: dict[str, np.ndarray] = {}
+    if source is not None:  # ReSynth: FreeCloth's cut_map.pkl (when found) is read here, not by the frames stage
+        choice, official = _resynth_cut_map(ctx, len(body["bp_face"]))
+        if official is not None:
+            gt = extra["official_labels"] = official  # the shards' gt_label column
     if source == "official":  # FreeCloth's cut_map.pkl is the artifact's cut map; ours is only scored against it
-        if np.any(gt == 255):
-            raise FreeclothError(f"{ctx.subject.id}: stages.cutmap.source: 'official' but frame {fid} has no cut map")
         result = _official_result(gt, body, frame["posed_vertices"], result["uv_labels"].shape[0])
-    save_npz(ctx.out_dir / "cutmap.npz", **cutmap_arrays(result))
+    save_npz(ctx.out_dir / "cutmap.npz", **cutmap_arrays(result), **extra)
     labels = result["labels"]
     stats: dict[str, Any] = {"frame": fid, "counts": {str(k): int((labels == k).sum()) for k in (0, 1, 2)}}
     if np.all(gt != 255):
         stats["accuracy"] = {k: round(float(v), 4) for k, v in cutmap_accuracy(ours, gt).items()}
     if source is not None:
-        stats["source"] = source
-        notes = [f"cut map: {source} ({'cut_map.pkl' if source == 'official' else 'computed'}) [stages.cutmap.source]"]
+        frame_file = frames_index(ctx.inputs["frames"])["frames"][fid].get("file")
+        backend = ctx.inputs["segment"].manifest["params"]["backend"]
+        stats.update(
+            source=source,
+            source_why=choice.why,
+            cut_map_file=str(choice.cut_map) if choice.cut_map is not None else None,
+            frame_file=frame_file,
+        )
+        made = (
+            f"FreeCloth's labels from {choice.cut_map}"
+            if source == "official"
+            else f"computed by freecloth from the {backend} segment masks"
+        )
+        notes = [
+            f"cut map: {source}, {made} ({choice.why}) [stages.cutmap.source]",
+            f"cut-map frame: {fid} ({frame_file}, the nearest-canonical train frame)",
+        ]
         if "accuracy" in stats:
             a = stats["accuracy"]
             notes.append(
@@ -375,6 +394,20 @@ def run_cutmap(ctx: StageContext) -> dict[str, Any]:
     )
     save_png(ctx.out_dir / "cutmap.png", cutmap_viz(views, masks, result, body, frame["posed_vertices"], title=title))
     return stats
+
+
+def _resynth_cut_map(ctx: StageContext, n_points: int) -> tuple[Any, np.ndarray | None]:
+    """(how the source was chosen, FreeCloth's labels (N,) uint8 or None when no cut_map.pkl is found). The file must
+    still be the one the key was made from (its sha256 is in the params)."""
+    from pipeline.dag import _file_sha, resynth_cutmap_choice
+    from pipeline.sources.resynth.cutmap import load_cut_map
+
+    choice = resynth_cutmap_choice(ctx.subject)
+    if choice.cut_map is None:
+        return choice, None
+    if _file_sha(choice.cut_map) != ctx.params.cut_map_sha256:
+        raise FreeclothError(f"{choice.cut_map}: changed while freecloth was running: run the command again")
+    return choice, load_cut_map(choice.cut_map, ctx.subject.resynth.subject, n_points)
 
 
 def _official_result(

@@ -131,18 +131,15 @@ def _resynth_job(rec: dict[str, Any]) -> tuple[int, dict[str, np.ndarray]]:
 
 
 def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
-    """ReSynth frames: every npz of <root>/<subject>/{train,test}; the split is the folder's."""
-    from pipeline.sources.resynth.cutmap import load_cut_map
+    """ReSynth frames: every npz of <root>/<subject>/{train,test}; the split is the folder's. FreeCloth's cut map is
+    not part of the frames (bp_gt_label 255): the cutmap stage reads it, so editing it stales only what follows."""
     from pipeline.sources.resynth.frames import resynth_index
-    from pipeline.sources.resynth.layout import resolve_layout
     from pipeline.stages.body import load_body
 
     spec = ctx.params.resynth
     body = load_body(ctx.inputs["body"])
     index = resynth_index(spec.root, spec.subject, n_vertices=len(body["canonical_vertices"]))
-    cut_map = resolve_layout(spec.root, spec.subject, spec.cut_map).cut_map  # named, or found beside the subjects
-    gt = load_cut_map(cut_map, spec.subject, len(body["bp_face"])) if cut_map is not None else None
-    state = {"body": body, "root": str(spec.root), "gt": gt, "canonical": index["canonical_frame"]}
+    state = {"body": body, "root": str(spec.root), "gt": None, "canonical": index["canonical_frame"]}
     (ctx.out_dir / "frames").mkdir()
     try:
         labels = [f"frame {r['id']}" for r in index["frames"]]
@@ -160,5 +157,5 @@ def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
         "frames": len(recs),
         "splits": {s: sum(r["split"] == s for r in recs) for s in ("train", "test")},
         "canonical_frame": c,  # the nearest-canonical train frame
-        "cut_map": str(cut_map) if cut_map is not None else None,
+        "canonical_frame_file": recs[c]["file"],
     }

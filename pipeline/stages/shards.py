@@ -303,6 +303,9 @@ class _FrameArrays:
         if ctx.subject.source == "demo":  # parametric body: per-frame bones + skinning replace (V, 3, 4) reads
             self.model = body_model_for(ctx.subject, ctx.cache.root)
             self.skin = {"skin_indices": self.model.skin_indices, "skin_weights": self.model.skin_weights}
+        # ReSynth: FreeCloth's cut map comes through the cutmap artifact (the frames carry 255, see the frames stage)
+        official = load_npz(ctx.inputs["cutmap"].file("cutmap.npz")).get("official_labels")
+        self.gt = None if official is None else np.asarray(official, dtype=np.uint8)
         self.lbs_error = 0.0
         self.blend_max, self.blend_sum, self.blend_n = 0.0, 0.0, 0  # plain LBS blend vs posed surface (stage stat)
 
@@ -323,7 +326,7 @@ class _FrameArrays:
             "body_xyz": xyz.astype(np.float32),
             "body_normal": point_normals(verts, faces, self.bp),
             "body_transform": t,
-            "body_gt_label": f["bp_gt_label"],
+            "body_gt_label": f["bp_gt_label"] if self.gt is None else self.gt,
             "verts_xyz": verts,
             "verts_transform": f["vertex_transforms"],
             "scan_xyz": f["scan_points"],
