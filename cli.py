@@ -21,6 +21,8 @@ app = typer.Typer(
 )
 preprocess_app = typer.Typer(help="Run the preprocessing DAG.", no_args_is_help=True)
 app.add_typer(preprocess_app, name="preprocess")
+sam_app = typer.Typer(help="Segment Anything: turn a checkpoint into the ONNX files the segment stage reads.")
+app.add_typer(sam_app, name="sam", no_args_is_help=True)
 
 
 class State:
@@ -203,6 +205,20 @@ def cutmap(
     from commands.cutmap import cutmap_command
 
     cutmap_command(subject, viz, segmenter, sam_encoder, sam_decoder, out, _cache(), RichReporter, _console())
+
+
+@sam_app.command("export")
+def sam_export(
+    checkpoint: Annotated[Path, typer.Argument(help="SAM checkpoint (.pth), e.g. sam_vit_b_01ec64.pth.")],
+    out_dir: Annotated[
+        Path, typer.Argument(help="Folder for encoder.onnx, decoder.onnx, sam-export.json (new or empty).")
+    ],
+    check: Annotated[bool, typer.Option(help="Compare the ONNX pair with the torch model on one image.")] = True,
+) -> None:
+    """Export CHECKPOINT to the encoder/decoder ONNX pair for --sam-encoder/--sam-decoder (needs the sam extra)."""
+    from commands.sam import export_command
+
+    export_command(checkpoint, out_dir, check, _console())
 
 
 @app.command()
