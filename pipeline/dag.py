@@ -255,9 +255,22 @@ class ShardStageParams(ShardParams):
     garment: str | None = None
 
 
+class FaceNormalShardStageParams(ShardStageParams):
+    # body.normals 'face' (ReSynth's default): the shards' body `normal` column holds each point's posed face normal,
+    # as its canonical normal is its face's. Only these subjects carry the field: the vertex-normal keys (the demo
+    # DAG's, pinned by tests/test_layout.py) stay as they were.
+    body_normals: Literal["face"] = "face"
+
+
+def body_normals_kind(s: Subject) -> Literal["face", "vertex"]:
+    """body.normals as the body stage resolves it: as written, else 'face' for ReSynth, 'vertex' for demo subjects."""
+    return s.body.normals or ("face" if s.source == "resynth" else "vertex")
+
+
 def _shard_params(s: Subject) -> ShardParams:
     garment = s.garment.get("type")
-    return ShardStageParams(**s.stages.shards.model_dump(), garment=None if garment is None else str(garment))
+    cls = FaceNormalShardStageParams if body_normals_kind(s) == "face" else ShardStageParams
+    return cls(**s.stages.shards.model_dump(), garment=None if garment is None else str(garment))
 
 
 STAGES = (

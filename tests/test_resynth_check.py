@@ -248,3 +248,34 @@ def test_cutmap_and_inspect_print_the_choices(fakes: dict[str, Any], tmp_path: P
     finally:
         for k in wide:
             os.environ.pop(k)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Item 7: the shards' body normal column follows body.normals
+
+
+def test_shard_body_normals_follow_the_normals_choice(fakes: dict[str, Any], tmp_path: Path) -> None:
+    from model.train.data import ShardReader
+    from pipeline.dag import PIPELINE
+    from pipeline.engine.cache import Cache
+    from pipeline.stages.body import load_body
+    from pipeline.stages.frames import load_frame
+
+    root, assets = write_freecloth_layout(fakes, tmp_path)
+    cache = Cache(tmp_path / "cache")
+    cols = {"body": ("normal",)}
+    got = {}
+    for kind in ("face", "vertex"):
+        extra = {"body__normals": kind} if kind == "vertex" else {}  # face: ReSynth's default, unset
+        res = PIPELINE.run(load_subject(_manifest(tmp_path, f"rs-{kind}", root, assets, fakes["model_dir"], **extra)),
+                           cache, ["shards"])  # fmt: skip
+        reader = ShardReader(res["shards"].artifact.path, "train", cols)
+        frame = load_frame(res["frames"].artifact, 0)
+        body = load_body(res["body"].artifact)
+        got[kind] = reader.read(0)["body_normal"]
+        if kind == "face":  # independent: FreeCloth's (v1 - v0) x (v2 - v1) on the posed body, at each point's face
+            t = frame["posed_vertices"].astype(np.float64)[body["faces"][body["bp_face"]]]
+            n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 1])
+            np.testing.assert_allclose(got[kind], n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-5)
+    ang = np.degrees(np.arccos(np.clip((got["face"] * got["vertex"]).sum(1), -1.0, 1.0)))
+    assert ang.max() > 5.0  # the vertex-normal column is another column

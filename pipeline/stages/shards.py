@@ -298,6 +298,7 @@ class _FrameArrays:
         from pipeline.stages.body import body_model_for
 
         self.frames_art, self.body, self.bp = ctx.inputs["frames"], body, _bp(body)
+        self.normals = getattr(ctx.params, "body_normals", "vertex")  # posed normals of the kind body.normals names
         self.model = None
         self.skin: dict[str, np.ndarray] = {}
         if ctx.subject.source == "demo":  # parametric body: per-frame bones + skinning replace (V, 3, 4) reads
@@ -324,7 +325,7 @@ class _FrameArrays:
         out = {
             "pose": f["pose"],
             "body_xyz": xyz.astype(np.float32),
-            "body_normal": point_normals(verts, faces, self.bp),
+            "body_normal": point_normals(verts, faces, self.bp, self.normals),
             "body_transform": t,
             "body_gt_label": f["bp_gt_label"] if self.gt is None else self.gt,
             "verts_xyz": verts,
