@@ -38,8 +38,9 @@ class FramesStageParams(_P):
 
 # Versions of the ReSynth readers (pipeline.sources.resynth), one per stage: bump one when its stage writes other bytes
 # for ReSynth subjects from the same inputs. They enter only the ReSynth stages' params (the subclasses below), never
-# the demo keys. frames 3: no cut map in the frames (the cutmap stage reads cut_map.pkl); cutmap 3: it does.
-RESYNTH_READER = "2"
+# the demo keys. body 3: FreeCloth's smplx_face_part.json gives the unclothed and leg parts; frames 3: no cut map in
+# the frames (the cutmap stage reads cut_map.pkl); cutmap 3: it does.
+RESYNTH_READER = "3"
 RESYNTH_FRAMES_READER = "3"
 RESYNTH_CUTMAP_READER = "3"
 
@@ -163,6 +164,12 @@ def _body_params(s: Subject) -> BodyStageParams:
         f"uv_assets/{k}": _file_sha(p)
         for k, p in find_uv_files(s.resynth.uv_assets, s.body.uv_resolution).files().items()
     }
+    if s.resynth.face_parts == "official":
+        from pipeline.sources.resynth.layout import face_part_file
+
+        lists = face_part_file(s.resynth.uv_assets, s.body.uv_resolution)
+        if lists is not None:
+            files["uv_assets/face_parts"] = _file_sha(lists)
     obj = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map).canonical_body(s.resynth.canonical)
     if obj is not None:
         files["minimal_body_shape"] = _file_sha(obj)

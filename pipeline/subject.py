@@ -140,6 +140,9 @@ class ResynthSpec(Strict):
     # Part labels (pipeline.body.smplx.smplx_vertex_parts): 'skirt' = SkiRT's merge of joints > 21 (official),
     # 'dominant' = ours (argmax over all 55 joints).
     part_rule: Literal["skirt", "dominant"] = "skirt"
+    # Unclothed and leg parts: 'official' = FreeCloth's assets/smplx_face_part.json when it is there, 'skinning' =
+    # part_rule everywhere.
+    face_parts: Literal["official", "skinning"] = "official"
 
 
 class Subject(Strict):

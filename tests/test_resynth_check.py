@@ -279,3 +279,73 @@ def test_shard_body_normals_follow_the_normals_choice(fakes: dict[str, Any], tmp
             np.testing.assert_allclose(got[kind], n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-5)
     ang = np.degrees(np.arccos(np.clip((got["face"] * got["vertex"]).sum(1), -1.0, 1.0)))
     assert ang.max() > 5.0  # the vertex-normal column is another column
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Item 8: FreeCloth's smplx_face_part.json gives the unclothed and leg parts
+
+
+def _face_lists(v: np.ndarray, f: np.ndarray) -> dict[str, list[int]]:
+    """Region face lists of the fake ellipsoid body (SMPL-X axes), in FreeCloth's json layout; feet and leftleg share
+    some faces, as FreeCloth's do."""
+    c = v[f].mean(axis=1)
+    x, y = c[:, 0], c[:, 1]
+    pick = lambda m: [int(i) for i in np.flatnonzero(m)]  # noqa: E731
+    return {
+        "head": pick(y > 0.6),
+        "hand": pick((np.abs(x) > 0.18) & (np.abs(y) < 0.2)),
+        "feet": pick(y < -0.75),
+        "leftupleg": pick((y < -0.2) & (y >= -0.5) & (x > 0)),
+        "rightupleg": pick((y < -0.2) & (y >= -0.5) & (x <= 0)),
+        "leftleg": pick((y < -0.5) & (x > 0)),
+        "rightleg": pick((y < -0.5) & (y >= -0.75) & (x <= 0)),
+        "body": pick(np.abs(y) <= 0.6),
+    }
+
+
+def test_face_part_lists_give_the_unclothed_and_leg_parts(fakes: dict[str, Any], tmp_path: Path) -> None:
+    from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part
+    from pipeline.dag import PIPELINE
+    from pipeline.sources.resynth.assets import resynth_body
+
+    root, assets = write_freecloth_layout(fakes, tmp_path)
+    v, f = fakes["v"], fakes["f"]
+    lists = _face_lists(v, f)
+    assert set(lists["feet"]) & set(lists["leftleg"])
+    (assets / "smplx_face_part.json").write_text(json.dumps(lists))
+    official = load_subject(_manifest(tmp_path, "rs-fp", root, assets, fakes["model_dir"]))
+    skinning = load_subject(
+        _manifest(tmp_path, "rs-sk", root, assets, fakes["model_dir"], resynth__face_parts="skinning")
+    )
+    arrays, choices = resynth_body(official.resynth, official.body)
+    plain, _ = resynth_body(skinning.resynth, skinning.body)
+    # independent: each body point's part from the lists themselves (unclothed lists first, side by centroid x)
+    left = v[f].mean(axis=1)[:, 0] > 0
+    want = np.full(len(f), 255)
+    order = [("rightleg", Part.LOWERLEG_R), ("leftleg", Part.LOWERLEG_L), ("rightupleg", Part.UPPERLEG_R),
+             ("leftupleg", Part.UPPERLEG_L)]  # fmt: skip
+    for key, part in order:
+        want[lists[key]] = part
+    for key, (pl, pr) in (("feet", (Part.FOOT_L, Part.FOOT_R)), ("hand", (Part.HAND_L, Part.HAND_R))):
+        ids = np.asarray(lists[key])
+        want[ids] = np.where(left[ids], pl, pr)
+    want[lists["head"]] = Part.HEAD
+    on = want[arrays["bp_face"]]
+    listed = on != 255
+    np.testing.assert_array_equal(arrays["bp_part"][listed], on[listed])
+    special = [int(p) for p in (*UNCLOTHED_PARTS, *LEG_PARTS)]
+    assert not np.isin(arrays["bp_part"][~listed], special).any()  # off the lists: never unclothed or a leg
+    n_u = int(np.isin(arrays["bp_face"], lists["head"] + lists["hand"] + lists["feet"]).sum())
+    assert choices["face_parts_counts"]["unclothed"] == n_u
+    assert choices["face_parts_file"] == str(assets / "smplx_face_part.json")
+    diff = int(np.sum(arrays["bp_part"] != plain["bp_part"]))
+    assert diff > 0 and choices["body_points_differing_from_skinning"] == diff
+    assert choices["skinning_counts"]["unclothed"] == int(np.isin(plain["bp_part"], special[:5]).sum())
+    # the file is read, so it is in the body key; 'skinning' reads and keys nothing of it
+    files = PIPELINE.plan(official, ["body"])[0].params.files_sha256
+    assert "uv_assets/face_parts" in files
+    assert "uv_assets/face_parts" not in PIPELINE.plan(skinning, ["body"])[0].params.files_sha256
+    key = PIPELINE.plan(official, ["body"])[0].key
+    lists["head"] = lists["head"][:-1]
+    (assets / "smplx_face_part.json").write_text(json.dumps(lists))
+    assert PIPELINE.plan(official, ["body"])[0].key != key

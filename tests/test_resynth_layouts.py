@@ -377,6 +377,12 @@ def test_subjects_check(fakes: dict[str, Any], tmp_path: Path) -> None:
     pop_root, pop_assets = write_pop_layout(fakes, tmp_path / "pop")
     good = _manifest(tmp_path, "rs-good", fc_root, fc_assets, fakes["model_dir"])
     parts = {"head": list(range(0, 40)), "hand": list(range(40, 60)), "feet": list(range(60, 70)), "body": []}
+    parts.update(
+        {
+            k: list(range(70 + 10 * i, 80 + 10 * i))
+            for i, k in enumerate(("leftupleg", "leftleg", "rightupleg", "rightleg"))
+        }
+    )
     (fc_assets / "smplx_face_part.json").write_text(json.dumps(parts))  # FreeCloth ships it beside the rasters
     n_unclothed = int(np.isin(fakes["bp"].face, np.arange(70)).sum())
     out = _cli("subjects", "--check", str(good), "--json", cache=tmp_path / "c")
@@ -386,7 +392,8 @@ def test_subjects_check(fakes: dict[str, Any], tmp_path: Path) -> None:
     assert rep["ok"] and str(fc_root / SUBJECT) in text and str(fc_root / "cut_map.pkl") in text
     assert f"{len(fakes['bp'])} body points" in text and f"{len(fakes['labels'])} labels" in text
     assert "2 files in" in text and "1 files in" in text and "faces_mask.pkl" in text
-    assert f"head/hand/feet faces hold {n_unclothed} body points" in text
+    assert f"unclothed (head/hand/feet) {n_unclothed} body points" in text
+    assert rep["choices"]["face parts"].startswith(str(fc_assets / "smplx_face_part.json"))
     ch = rep["choices"]
     assert ch["cut map source"].startswith("official (default: the file is there)")
     assert ch["canonical body"].startswith(str(fc_root / "minimal_body_shape" / f"{SUBJECT}.obj"))

@@ -32,7 +32,9 @@ Choices (each named in the manifest, recorded in the body artifact's stats, prin
 ----------------------------------------------------------------------------------------------------------
 resynth.canonical 'subject' (default) | 'template'; body.normals 'face' (default for ReSynth: FreeCloth's face
 normals) | 'vertex'; resynth.part_rule 'skirt' (default: SkiRT's merge of joints > 21 before the argmax) |
-'dominant' (``pipeline.body.smplx.smplx_vertex_parts``).
+'dominant' (``pipeline.body.smplx.smplx_vertex_parts``); resynth.face_parts 'official' (default: FreeCloth's
+``assets/smplx_face_part.json``, when it is beside the UV rasters, gives the head/hand/feet and the four leg parts,
+as FreeCloth's loader uses its leg lists; the skinning rule labels the rest) | 'skinning' (the rule everywhere).
 
 Body points and corner UVs
 --------------------------
@@ -56,7 +58,7 @@ part (``pipeline.body.parts.Part`` order) the axis-angle of the chordal mean of 
 vertex_transforms (V, 4, 4) with rotation = vtransf[:3, :3] and translation t_i = posed_i - R_i canonical_i
 (computed in float64), so T_i @ [canonical_i, 1] = [posed_i, 1] exactly (to float32 round-off); scan_points,
 scan_normals (S, 3) (normals renormalised); scan_label (S,) uint8 all 255 (unknown: real scans carry no garment
-labels); bp_gt_label (N,) uint8 from the cut map, else all 255; clearance (1,) float32 NaN (unknown);
+labels); bp_gt_label (N,) uint8 all 255 (the cutmap stage reads FreeCloth's cut map); clearance (1,) float32 NaN;
 scan_vertices (Vs, 3) float32, scan_faces (Fs, 3) int32, scan_face_label (Fs,) uint8 all 255: the screened-Poisson
 mesh of the scan points when ``with_mesh`` (only the near-canonical frame needs it), else empty (0, 3)/(0,) arrays.
 
@@ -73,11 +75,18 @@ from typing import Any
 import numpy as np
 
 from pipeline.body.arrays import body_arrays
-from pipeline.body.parts import point_parts
+from pipeline.body.parts import LEG_PARTS, NO_SEGMENT, UNCLOTHED_PARTS, Part, label_vertices, point_parts
 from pipeline.body.points import BodyPoints, NormalKind, pixel_centers_uv
 from pipeline.body.smplx import PartRule, SmplxModel, axes_points, load_obj_vertices, load_smplx_model
 from pipeline.errors import FreeclothError
-from pipeline.sources.resynth.layout import FACES_FILE, Canonical, find_uv_files, resolve_layout, uv_file_names
+from pipeline.sources.resynth.layout import (
+    FACES_FILE,
+    Canonical,
+    face_part_file,
+    find_uv_files,
+    resolve_layout,
+    uv_file_names,
+)
 from pipeline.userfiles import check_array, load_npy
 
 UV_MASK_FILE, UV_BARY_FILE = uv_file_names(256)
@@ -317,6 +326,7 @@ def body_arrays_from_smplx(
     to_freecloth_axes: bool = True,
     normals: NormalKind = "face",
     part_rule: PartRule = "skirt",
+    face_lists: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The `body` artifact's arrays (exactly ``pipeline.body.arrays.BODY_KEYS`` and dtypes) for an SMPL-X body whose
     body points come from POP's UV assets (not from rasterising its UVs).
@@ -326,7 +336,8 @@ def body_arrays_from_smplx(
     SMPL-X axes; mapped to freecloth axes when `to_freecloth_axes`); normals: bp_normal as FreeCloth's face normals
     ('face') or interpolated vertex normals ('vertex'); part_rule: ``smplx_vertex_parts``'s rule. corner_uvs
     (F, 3, 2) are the file's vt[ft] (v flipped to match the raster when needed) when its faces equal the assets',
-    else `corner_uvs_from_raster`.
+    else `corner_uvs_from_raster`. face_lists: (F,) `load_face_parts` codes: the parts of their faces
+    (`parts_from_face_lists`), the skinning rule elsewhere.
     """
     faces = np.asarray(uv.faces, dtype=np.int32)
     n_v = model.n_vertices
@@ -344,7 +355,12 @@ def body_arrays_from_smplx(
         corner_uvs = orient_corner_uvs(model.corner_uvs, bp)
     else:
         corner_uvs = corner_uvs_from_raster(faces, bp)
-    return body_arrays(verts, faces, corner_uvs, parts, bp, normals)
+    arrays = body_arrays(verts, faces, corner_uvs, parts, bp, normals)
+    if face_lists is not None:
+        arrays["vertex_parts"], arrays["bp_part"] = parts_from_face_lists(
+            face_lists, faces, parts, arrays["bp_face"], arrays["bp_bary"]
+        )
+    return arrays
 
 
 def resynth_body_arrays(
@@ -364,6 +380,67 @@ def resynth_body_arrays(
     )[0]
 
 
+# FreeCloth's lists -> our parts; 'hand' and 'feet' hold both sides (split by the side of the face, left = +x).
+# Unclothed lists first: a face in both 'feet' and a leg list is a foot (head + hand + feet = the paper's N_u).
+FACE_PART_LISTS: tuple[tuple[str, tuple[Part, ...]], ...] = (
+    ("head", (Part.HEAD,)),
+    ("hand", (Part.HAND_L, Part.HAND_R)),
+    ("feet", (Part.FOOT_L, Part.FOOT_R)),
+    ("leftupleg", (Part.UPPERLEG_L,)),
+    ("rightupleg", (Part.UPPERLEG_R,)),
+    ("leftleg", (Part.LOWERLEG_L,)),
+    ("rightleg", (Part.LOWERLEG_R,)),
+)
+# Outside the lists no point is unclothed or a condition part: what the skinning rule would call so is clothed.
+_OUTSIDE_LISTS = {Part.HEAD: Part.TORSO, Part.HAND_L: Part.ARM_L, Part.HAND_R: Part.ARM_R}
+
+
+def load_face_parts(path: Path, faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """FreeCloth's smplx_face_part.json -> (F,) uint8 Part codes, NO_SEGMENT on faces in none of FACE_PART_LISTS.
+
+    faces: (F, 3); vertices: (V, 3) in SMPL-X axes (a hand/foot face is left when its centroid has x > 0).
+    Errors name the file and the list.
+    """
+    import json
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise FreeclothError(f"{path}: not readable JSON ({' '.join(str(e).split())[:200]})") from None
+    n_f = len(faces)
+    out = np.full(n_f, NO_SEGMENT, dtype=np.uint8)
+    left = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)].mean(axis=1)[:, 0] > 0
+    for key, parts in reversed(FACE_PART_LISTS):  # reversed: the earlier lists win shared faces
+        ids = data.get(key) if isinstance(data, dict) else None
+        if not isinstance(ids, list) or not all(isinstance(i, int) and 0 <= i < n_f for i in ids):
+            raise FreeclothError(f"{path}: {key}: expected a list of face ids in [0, {n_f})")
+        ids_a = np.asarray(ids, dtype=np.int64)
+        if len(parts) == 1:
+            out[ids_a] = parts[0]
+        else:
+            out[ids_a] = np.where(left[ids_a], parts[0], parts[1])
+    return out
+
+
+def parts_from_face_lists(
+    face_lists: np.ndarray, faces: np.ndarray, skin_parts: np.ndarray, bp_face: np.ndarray, bp_bary: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(vertex_parts (V,), bp_part (N,)) uint8 with the listed faces' parts (`load_face_parts`).
+
+    A body point on a listed face takes the list's part (so the head/hand/feet lists hold exactly their body points);
+    elsewhere the nearest corner's part, never an unclothed or leg part. A vertex takes the most common list of its
+    faces (`label_vertices`), else its skinning part (skin_parts (V,)) made clothed: head -> torso, hand -> arm, feet
+    and legs -> torso.
+    """
+    outside = np.arange(len(Part))
+    for part in (*UNCLOTHED_PARTS, *LEG_PARTS):
+        outside[part] = _OUTSIDE_LISTS.get(part, Part.TORSO)
+    vparts = label_vertices(faces, face_lists, outside[np.asarray(skin_parts, dtype=np.int64)])
+    on_list = face_lists[bp_face]
+    nearest = outside[point_parts(vparts, faces, bp_face, bp_bary).astype(np.int64)]
+    return vparts, np.where(on_list != NO_SEGMENT, on_list, nearest).astype(np.uint8)
+
+
 def _resynth_body(
     root: Path | str,
     subject: str,
@@ -374,14 +451,19 @@ def _resynth_body(
     canonical: Canonical,
     normals: NormalKind,
     part_rule: PartRule,
+    face_parts: str = "official",
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     model = load_smplx_model(model_path)
     uv = load_uv_assets(uv_assets, resolution, model)
     obj = resolve_layout(root, subject).canonical_body(canonical)
     cano = load_obj_vertices(obj, model.n_vertices) if obj is not None else None
-    arrays = body_arrays_from_smplx(model, uv, cano, to_freecloth_axes, normals, part_rule)
+    lists_file = face_part_file(uv_assets, resolution) if face_parts == "official" else None
+    lists = load_face_parts(lists_file, uv.faces, model.v_template) if lists_file is not None else None
+    arrays = body_arrays_from_smplx(model, uv, cano, to_freecloth_axes, normals, part_rule, lists)
     other: PartRule = "dominant" if part_rule == "skirt" else "skirt"
     alt = model.vertex_parts(other)
+    if lists is not None:
+        alt = parts_from_face_lists(lists, arrays["faces"], alt, arrays["bp_face"], arrays["bp_bary"])[0]
     changed = int(np.sum(point_parts(alt, arrays["faces"], arrays["bp_face"], arrays["bp_bary"]) != arrays["bp_part"]))
     choices = {
         "canonical": canonical,
@@ -391,19 +473,45 @@ def _resynth_body(
         f"body_points_differing_under_{other}": changed,
         "uv_layout": uv.layout,
         "faces_from": str(uv.faces_path),
+        "face_parts": face_parts,
+        "face_parts_file": str(lists_file) if lists_file is not None else None,
     }
+    if lists is not None:  # what the lists change against the skinning rule alone (the counts a user compares)
+        skin = point_parts(model.vertex_parts(part_rule), arrays["faces"], arrays["bp_face"], arrays["bp_bary"])
+        choices["face_parts_counts"] = part_counts(arrays["bp_part"])
+        choices["skinning_counts"] = part_counts(skin)
+        choices["body_points_differing_from_skinning"] = int(np.sum(skin != arrays["bp_part"]))
     return arrays, choices
+
+
+def part_counts(bp_part: np.ndarray) -> dict[str, int]:
+    """{'unclothed': N_u, '<leg part>': n, ...}: the body points of the unclothed set and of each condition part."""
+    p = np.asarray(bp_part)
+    out = {"unclothed": int(np.isin(p, [int(q) for q in UNCLOTHED_PARTS]).sum())}
+    out.update({q.name.lower(): int((p == int(q)).sum()) for q in LEG_PARTS})
+    return out
 
 
 def choice_notes(choices: dict[str, Any]) -> list[str]:
     """The lines the CLI prints for the choices of `resynth_body` (each with the manifest key that changes it)."""
     other = "dominant" if choices["part_rule"] == "skirt" else "skirt"
-    return [
+    notes = [
         f"canonical body: {choices['canonical_file']} [resynth.canonical: {choices['canonical']}]",
         f"normals: {choices['normals']} [body.normals]; part rule: {choices['part_rule']} [resynth.part_rule], "
         f"{choices[f'body_points_differing_under_{other}']} body points would differ under '{other}'",
         f"UV assets: {choices['uv_layout']} layout, faces from {choices['faces_from']}",
     ]
+    if choices.get("face_parts_file"):
+        lists, skin = choices["face_parts_counts"], choices["skinning_counts"]
+        notes.append(
+            f"face parts: {choices['face_parts_file']} gives the unclothed and leg parts [resynth.face_parts: "
+            f"official]: unclothed {lists['unclothed']} body points (skinning rule: {skin['unclothed']}), legs "
+            + ", ".join(f"{k} {v} ({skin[k]})" for k, v in lists.items() if k != "unclothed")
+            + f"; {choices['body_points_differing_from_skinning']} body points change part"
+        )
+    else:
+        notes.append(f"face parts: the skinning rule [resynth.face_parts: {choices.get('face_parts', 'official')}]")
+    return notes
 
 
 def resynth_body(resynth: Any, body: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -424,4 +532,5 @@ def resynth_body(resynth: Any, body: Any) -> tuple[dict[str, np.ndarray], dict[s
         resynth.canonical,
         body.normals or "face",
         resynth.part_rule,
+        resynth.face_parts,
     )

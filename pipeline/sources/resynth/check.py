@@ -176,7 +176,7 @@ def check_resynth(subject: Any, progress: Progress | None = None) -> CheckReport
         _check_frames(rep, lay, n_v, progress)
     uv_files = _guard(rep, "UV assets", lambda: find_uv_files(spec.uv_assets, body.uv_resolution))
     uv = (
-        _guard(rep, "UV assets", lambda: _check_uv(rep, spec.uv_assets, body.uv_resolution, model))
+        _guard(rep, "UV assets", lambda: _check_uv(rep, spec.uv_assets, body.uv_resolution, model, spec))
         if uv_files
         else None
     )
@@ -204,7 +204,7 @@ def _check_model(rep: CheckReport, model_path: Any) -> Any:
     return m
 
 
-def _check_uv(rep: CheckReport, folder: Any, resolution: int, model: Any) -> Any:
+def _check_uv(rep: CheckReport, folder: Any, resolution: int, model: Any, spec: Any) -> Any:
     from pipeline.sources.resynth.assets import load_uv_assets
 
     uv = load_uv_assets(folder, resolution, model)
@@ -215,30 +215,42 @@ def _check_uv(rep: CheckReport, folder: Any, resolution: int, model: Any) -> Any
         f"{uv.layout} layout: {uv.mask_path} {uv.face_image.shape}, {uv.bary_path} ({resolution**2}, 3): "
         f"{len(uv.points)} body points on {n_faces} of {len(uv.faces)} faces; faces from {uv.faces_path}",
     )
-    _note_face_parts(rep, uv)
+    _guard(rep, "face parts", lambda: _note_face_parts(rep, uv, model, spec))
     return uv
 
 
-def _note_face_parts(rep: CheckReport, uv: Any) -> None:
-    """FreeCloth's assets/smplx_face_part.json (face lists per region) is reported, not read: on the real assets its
-    head + hand + feet faces hold exactly the paper's N_u = 13,240 unclothed body points."""
-    import json
+def _note_face_parts(rep: CheckReport, uv: Any, model: Any, spec: Any) -> None:
+    """FreeCloth's assets/smplx_face_part.json: read (resynth.face_parts 'official', the default) it gives the
+    unclothed and leg parts; on the real assets its head + hand + feet faces hold exactly the paper's N_u = 13,240
+    body points. Reports the counts it changes against the skinning rule."""
+    from pipeline.body.parts import point_parts
+    from pipeline.sources.resynth.assets import load_face_parts, part_counts, parts_from_face_lists
+    from pipeline.sources.resynth.layout import FACE_PART_FILE
 
-    path = uv.mask_path.parent / "smplx_face_part.json"
+    path = uv.mask_path.parent / FACE_PART_FILE
     if not path.is_file():
+        rep.choices["face parts"] = f"skinning rule (no {FACE_PART_FILE} beside the UV mask) [resynth.face_parts]"
         return
-    try:
-        parts = json.loads(path.read_text())
-        counts = {
-            k: int(np.isin(uv.points.face, np.asarray(parts[k], dtype=np.int64)).sum())
-            for k in ("head", "hand", "feet")
-        }
-    except (ValueError, KeyError, TypeError, OSError) as e:
-        rep.add("face parts", "warn", f"{path}: unreadable ({type(e).__name__}), not used")
+    if spec.face_parts != "official":
+        rep.add("face parts", "warn", f"{path}: not read [resynth.face_parts: skinning]")
+        rep.choices["face parts"] = "skinning rule (as written) [resynth.face_parts: official | skinning]"
         return
-    total = sum(counts.values())
-    detail = ", ".join(f"{k} {n}" for k, n in counts.items())
-    rep.add("face parts", "warn", f"{path}: not read; its head/hand/feet faces hold {total} body points ({detail})")
+    if model is None:
+        rep.add("face parts", "warn", f"{path}: not checked (the SMPL-X model did not read)")
+        return
+    lists = load_face_parts(path, uv.faces, model.v_template)
+    skin_v = model.vertex_parts(spec.part_rule)
+    _, bp_part = parts_from_face_lists(lists, uv.faces, skin_v, uv.points.face, uv.points.bary)
+    skin = point_parts(skin_v, uv.faces, uv.points.face, uv.points.bary)
+    got, base = part_counts(bp_part), part_counts(skin)
+    legs = ", ".join(f"{k} {v} ({base[k]})" for k, v in got.items() if k != "unclothed")
+    rep.add(
+        "face parts",
+        "ok",
+        f"{path}: unclothed (head/hand/feet) {got['unclothed']} body points (skinning rule: {base['unclothed']}); "
+        f"legs {legs}; {int(np.sum(bp_part != skin))} of {len(skin)} body points change part",
+    )
+    rep.choices["face parts"] = f"{path} (default: it is there) [resynth.face_parts: official | skinning]"
 
 
 def _check_canonical(rep: CheckReport, lay: ResynthLayout, canonical: str, model: Any) -> np.ndarray | None:

@@ -31,6 +31,7 @@ FACES_FILE = "smplx_faces.npy"
 CUT_MAP_FILE = "cut_map.pkl"
 FACES_MASK_FILE = "faces_mask.pkl"
 MINIMAL_BODY_DIR = "minimal_body_shape"
+FACE_PART_FILE = "smplx_face_part.json"  # FreeCloth's face lists per region, beside its UV rasters
 SPLITS_READ: tuple[str, ...] = ("train", "test")  # FreeCloth reads these two; POP's `val` is reported, not read
 Canonical = Literal["subject", "template"]
 
@@ -103,6 +104,12 @@ def find_uv_files(folder: Path | str, resolution: int = 256) -> UVFiles:
         f"{folder}: resynth.uv_assets: no {mask_name} / {bary_name} (R = body.uv_resolution = {resolution}; "
         f"searched: {_searched(tuple(searched))})"
     )
+
+
+def face_part_file(folder: Path | str, resolution: int = 256) -> Path | None:
+    """FreeCloth's smplx_face_part.json beside the UV mask (its flat assets/), or None when it is not there."""
+    p = find_uv_files(folder, resolution).mask.parent / FACE_PART_FILE
+    return p if p.is_file() else None
 
 
 # --------------------------------------------------------------------------------------------------------------------
