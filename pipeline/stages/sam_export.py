@@ -196,31 +196,14 @@ def _export(module: Any, args: tuple, path: Path, inputs: list[str], outputs: li
         )
 
 
-class _Encoder:
-    """The padded contract: the normalised, padded image -> image embeddings (a torch module built lazily)."""
-
-    @staticmethod
-    def module(sam: Any) -> Any:
-        import torch
-
-        class Enc(torch.nn.Module):
-            def __init__(self) -> None:
-                super().__init__()
-                self.image_encoder = sam.image_encoder
-
-            def forward(self, x: torch.Tensor) -> torch.Tensor:
-                return self.image_encoder(x)
-
-        return Enc().eval()
-
-
 def export_encoder(sam: Any, path: Path) -> None:
-    """``sam.image_encoder`` as ONNX: input ``x`` [1, 3, S, S] -> ``image_embeddings`` (S = the encoder's img_size)."""
+    """``sam.image_encoder`` as ONNX: input ``x`` [1, 3, S, S] -> ``image_embeddings`` (S = the encoder's img_size).
+    The normalisation and padding stay outside (the official contract: `normalize_and_pad`)."""
     import torch
 
     s = sam.image_encoder.img_size
     with torch.no_grad():
-        _export(_Encoder.module(sam), (torch.zeros(1, 3, s, s),), path, ["x"], ["image_embeddings"], {})
+        _export(sam.image_encoder.eval(), (torch.zeros(1, 3, s, s),), path, ["x"], ["image_embeddings"], {})
 
 
 def export_decoder(sam: Any, path: Path) -> None:
