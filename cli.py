@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import errno
-import json
 import os
 import re
 import sys
@@ -22,6 +21,8 @@ app = typer.Typer(
 )
 preprocess_app = typer.Typer(help="Run the preprocessing DAG.", no_args_is_help=True)
 app.add_typer(preprocess_app, name="preprocess")
+sam_app = typer.Typer(help="Segment Anything: turn a checkpoint into the ONNX files the segment stage reads.")
+app.add_typer(sam_app, name="sam", no_args_is_help=True)
 
 
 class State:
@@ -56,8 +57,10 @@ def _main(
 
 
 def _cache() -> Any:
+    from pipeline.dag import use_hash_memo
     from pipeline.engine.cache import Cache
 
+    use_hash_memo(STATE.cache_dir)  # user files' hashes, remembered across commands (keys stay content)
     return Cache(STATE.cache_dir)
 
 
@@ -210,6 +213,20 @@ def cutmap(
     cutmap_command(subject, viz, segmenter, sam_encoder, sam_decoder, out, _cache(), RichReporter, _console())
 
 
+@sam_app.command("export")
+def sam_export(
+    checkpoint: Annotated[Path, typer.Argument(help="SAM checkpoint (.pth), e.g. sam_vit_b_01ec64.pth.")],
+    out_dir: Annotated[
+        Path, typer.Argument(help="Folder for encoder.onnx, decoder.onnx, sam-export.json (new or empty).")
+    ],
+    check: Annotated[bool, typer.Option(help="Compare the ONNX pair with the torch model on one image.")] = True,
+) -> None:
+    """Export CHECKPOINT to the encoder/decoder ONNX pair for --sam-encoder/--sam-decoder (needs the sam extra)."""
+    from commands.sam import export_command
+
+    export_command(checkpoint, out_dir, check, _console())
+
+
 @app.command()
 def subjects(
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
@@ -224,45 +241,14 @@ def subjects(
     ] = None,
 ) -> None:
     """List the subject manifests: id, source, garment, frames, split sizes (or --check one subject's files)."""
+    from commands.subjects import check_command, list_command
+
     if check is not None:
-        from commands.subjects import check_command
-
-        code = check_command(check, json_out, _console())
-        if code:
-            raise typer.Exit(code)
-        return
-    from pipeline.subject import all_subjects, manifests_dir
-
-    rows = []
-    for path, s in all_subjects():
-        if isinstance(s, Exception):
-            rows.append({"id": path.stem, "error": str(s)})
-            continue
-        rows.append(
-            {
-                "id": s.id,
-                "source": s.source,
-                "garment": s.garment.get("type", "-") if s.source == "demo" else "scan",
-                "frames": sum(q.frames for q in s.frames.sequences),
-                **s.splits(),
-            }
-        )
-    if json_out:
-        print(json.dumps(rows, indent=2))
-        return
-    from rich.table import Table
-
-    t = Table(title=f"subjects in {manifests_dir()}")
-    for c in ("id", "source", "garment", "frames", "train", "test"):
-        t.add_column(c)
-    for r in rows:
-        if "error" in r:
-            t.add_row(r["id"], f"[red]{r['error']}[/red]", "", "", "", "")
-        else:
-            t.add_row(*(str(r[c]) for c in ("id", "source", "garment", "frames", "train", "test")))
-    _console().print(t)
-    if any("error" in r for r in rows):
-        raise typer.Exit(1)
+        code = check_command(check, json_out, _console(), quiet=STATE.verbosity < 0)
+    else:
+        code = list_command(json_out, _console())
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command()

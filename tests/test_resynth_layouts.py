@@ -324,9 +324,13 @@ def test_cutmap_source_official_by_default(fakes: dict[str, Any], tmp_path: Path
             assert st["accuracy"][k] == pytest.approx(val, abs=1e-4)
         assert any(f"generated {iou['iou_generated']:.3f}" in n for n in st["notes"])
     assert st_o["ours_counts"] == {str(k): int((lab_u == k).sum()) for k in range(3)}
-    # the cut map file is found beside the subject folder: the frames stage reads it and says so
-    assert res_o["frames"].artifact.manifest["stats"]["cut_map"] == str(root / "cut_map.pkl")
+    # the cut map file is found beside the subject folder: the cutmap stage reads it and says so
+    assert st_o["cut_map_file"] == st_u["cut_map_file"] == str(root / "cut_map.pkl")
+    assert st_o["source_why"] == f"default: {root / 'cut_map.pkl'} is there"
+    assert st_u["source_why"] == "as written in the manifest"
     assert res_o["frames"].artifact.manifest["stats"]["canonical_frame"] == 1  # the best train frame
+    name = f"{SUBJECT}/train/{SUBJECT}.96_seq_train.000002.npz"
+    assert st_o["frame_file"] == res_o["frames"].artifact.manifest["stats"]["canonical_frame_file"] == name
     # item 5: evaluation of these shards picks the official pinhole camera although the loader made them Z up
     from model.eval.plan import camera_kind, up_axis_of
     from pipeline.readers import shards_source
@@ -373,6 +377,12 @@ def test_subjects_check(fakes: dict[str, Any], tmp_path: Path) -> None:
     pop_root, pop_assets = write_pop_layout(fakes, tmp_path / "pop")
     good = _manifest(tmp_path, "rs-good", fc_root, fc_assets, fakes["model_dir"])
     parts = {"head": list(range(0, 40)), "hand": list(range(40, 60)), "feet": list(range(60, 70)), "body": []}
+    parts.update(
+        {
+            k: list(range(70 + 10 * i, 80 + 10 * i))
+            for i, k in enumerate(("leftupleg", "leftleg", "rightupleg", "rightleg"))
+        }
+    )
     (fc_assets / "smplx_face_part.json").write_text(json.dumps(parts))  # FreeCloth ships it beside the rasters
     n_unclothed = int(np.isin(fakes["bp"].face, np.arange(70)).sum())
     out = _cli("subjects", "--check", str(good), "--json", cache=tmp_path / "c")
@@ -382,7 +392,8 @@ def test_subjects_check(fakes: dict[str, Any], tmp_path: Path) -> None:
     assert rep["ok"] and str(fc_root / SUBJECT) in text and str(fc_root / "cut_map.pkl") in text
     assert f"{len(fakes['bp'])} body points" in text and f"{len(fakes['labels'])} labels" in text
     assert "2 files in" in text and "1 files in" in text and "faces_mask.pkl" in text
-    assert f"head/hand/feet faces hold {n_unclothed} body points" in text
+    assert f"unclothed (head/hand/feet) {n_unclothed} body points" in text
+    assert rep["choices"]["face parts"].startswith(str(fc_assets / "smplx_face_part.json"))
     ch = rep["choices"]
     assert ch["cut map source"].startswith("official (default: the file is there)")
     assert ch["canonical body"].startswith(str(fc_root / "minimal_body_shape" / f"{SUBJECT}.obj"))
