@@ -37,6 +37,7 @@ __all__ = [
     "point_scores",
     "predict_frame",
     "protocol_terms",
+    "reduce_prediction",
     "render_pair",
     "view_scores",
     "view_stats",
@@ -72,21 +73,29 @@ def predict_frame(
     t0 = time.perf_counter()
     out = model.predict(verts[None], transform[None])
     t1 = time.perf_counter()
-    pts = out.points[0].float()
-    nrm = torch.nn.functional.normalize(out.normals[0].float(), dim=-1)
+    pred = reduce_prediction(out.points[0], out.normals[0], out.branch, region_full, n_eval)
+    return pred, t1 - t0, time.perf_counter() - t1
+
+
+def reduce_prediction(
+    points: torch.Tensor, normals: torch.Tensor, branch: torch.Tensor, region_full: torch.Tensor, n_eval: int
+) -> Prediction:
+    """The evaluated cloud of one frame's merged output: normals normalised, FPS-reduced to `n_eval` points (start 0;
+    a cloud of ≤ n_eval points is kept whole, `metrics.fps_reduce`). points, normals (M, 3); branch, region_full (M,)
+    int64 → `Prediction` with (n, 3) / (n,) numpy arrays, n = min(n_eval, M)."""
+    pts = points.float()
+    nrm = torch.nn.functional.normalize(normals.float(), dim=-1)
     m = pts.shape[0]
     p, nr, idx = fps_reduce(pts, nrm, n=min(n_eval, m), start=0)
     assert nr is not None
-    t2 = time.perf_counter()
     idx_cpu = idx.cpu()
-    pred = Prediction(
+    return Prediction(
         points=p.cpu().numpy().astype(np.float32),
         normals=nr.cpu().numpy().astype(np.float32),
-        branch=out.branch.cpu()[idx_cpu].numpy().astype(np.int64),
+        branch=branch.cpu()[idx_cpu].numpy().astype(np.int64),
         region=region_full.cpu()[idx_cpu].numpy().astype(np.int64),
         n_output=int(m),
     )
-    return pred, t1 - t0, t2 - t1
 
 
 # ------------------------------------------------------------------------------------------------------ point clouds

@@ -58,7 +58,8 @@ def bary_interpolate(values: Tensor, corners: Tensor, bary: Tensor) -> Tensor:
     b, v, c = values.shape
     if corners.dim() == 3:
         return blend_corners(corner_values(values, corners), bary)
-    if values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64):
+    # traced (ONNX export): the gathers, which a graph can hold (scipy's product would be folded into a constant)
+    if values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64) and not torch.jit.is_tracing():
         q = corners.shape[0]
         dense = values.transpose(0, 1).reshape(v, b * c)
         if not (torch.is_grad_enabled() and values.requires_grad):
@@ -140,5 +141,8 @@ def mesh_vertex_normals(verts_xyz: Tensor, faces: Tensor) -> Tensor:
     n = torch.linalg.cross(t1 - t0, t2 - t0, dim=-1).reshape(-1, b * 3)
     acc = x.new_zeros(v, b * 3)
     for k in range(3):
-        acc = acc.index_add(0, faces[:, k], n)
+        if torch.jit.is_tracing():  # ONNX has no index_add with repeated indices; ScatterElements(add) sums the same
+            acc = acc.scatter_add(0, faces[:, k : k + 1].expand(-1, b * 3), n)
+        else:
+            acc = acc.index_add(0, faces[:, k], n)
     return F.normalize(acc.view(v, b, 3).transpose(0, 1), dim=-1)

@@ -1,0 +1,1 @@
+"""Exports of a trained model: the ONNX graph (`model.export.onnx`)."""
