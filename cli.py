@@ -445,6 +445,59 @@ def view(
     )
 
 
+@app.command()
+def animate(
+    run: Annotated[Path, typer.Argument(help="A training run directory.")],
+    motion: Annotated[
+        str, typer.Option(help="walk | random | a pose file (.npz with poses (T, P) or pose (P,), or .npy (T, P)).")
+    ] = "walk",
+    out: Annotated[Path | None, typer.Option(help="Output folder (default RUN/animate-MOTION).")] = None,
+    frames: Annotated[
+        int | None, typer.Option(help="Frames: generator length (default 60) or a file's first N.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the random motion.")] = 0,
+    runtime: Annotated[str, typer.Option(help="torch | onnx (onnxruntime; needs --onnx).")] = "torch",
+    onnx: Annotated[Path | None, typer.Option(help="The ONNX file of --runtime onnx (freecloth export-onnx).")] = None,
+    points: Annotated[str, typer.Option(help="Points per frame: all | eval (the FPS-reduced eval cloud) | N.")] = "all",
+    mesh: Annotated[bool, typer.Option("--mesh", help="Also a screened-Poisson mesh per frame.")] = False,
+    video: Annotated[bool, typer.Option("--video/--no-video", help="An MP4 of the front view (OpenCV).")] = True,
+    device: Annotated[str, typer.Option(help="cpu | cuda | auto")] = "cpu",
+    threads: Annotated[int, typer.Option(help="CPU threads for torch / onnxruntime.")] = 1,
+) -> None:
+    """Drive a trained avatar with new motion: per frame a PLY by branch, a contact sheet and an MP4."""
+    from commands.animate import animate_command
+
+    animate_command(
+        run=run,
+        motion=motion,
+        cache=_cache(),
+        out=out,
+        frames=frames,
+        seed=seed,
+        runtime=runtime,
+        onnx_file=onnx,
+        points=points,
+        mesh=mesh,
+        video=video,
+        device=device,
+        threads=threads,
+        console=_console() if STATE.verbosity >= 0 else None,
+    )
+
+
+@app.command("export-onnx")
+def export_onnx(
+    run: Annotated[Path, typer.Argument(help="A training run directory.")],
+    file: Annotated[Path, typer.Argument(help="The FILE.onnx to write.")],
+    frames: Annotated[int, typer.Option(help="Held-out frames torch and onnxruntime are compared on.")] = 2,
+    opset: Annotated[int, typer.Option(help="ONNX opset (>= 16).")] = 17,
+) -> None:
+    """Export a run's network as ONNX, checked against torch with onnxruntime (max abs difference <= 1e-4 m)."""
+    from commands.animate import export_onnx_command
+
+    export_onnx_command(run, file, _cache(), frames=frames, opset=opset, console=_console())
+
+
 # Errors of the machine rather than of freecloth: one line too (a full disk, a read-only or foreign cache folder).
 ENVIRONMENT_ERRNOS = frozenset(
     {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG, errno.EMFILE}

@@ -33,6 +33,7 @@ __all__ = [
     "open_shard",
     "read_frames_index",
     "read_row_group",
+    "shards_body_params",
     "shards_meta",
     "shards_source",
     "values_of",
@@ -97,3 +98,14 @@ def shards_source(shards: Path) -> str | None:
         return None
     src = index.get("source") if isinstance(index, dict) else None
     return str(src) if src is not None else None
+
+
+def shards_body_params(shards: Path) -> dict[str, object] | None:
+    """The body parameters (``body`` of the subject manifest: model, phenotype, model_path, ...) recorded by the
+    ``body`` artifact upstream of a shards artifact, or None when that artifact is not next to it in the cache."""
+    try:
+        key = read_json(Path(shards) / "manifest.json")["inputs"]["body"]["key"]
+        body = read_json(Path(shards).parent.parent / "body" / str(key) / "manifest.json")["params"]["body"]
+    except (KeyError, TypeError, FreeclothError, OSError):
+        return None
+    return dict(body) if isinstance(body, dict) else None
