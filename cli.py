@@ -463,6 +463,9 @@ def animate(
     video: Annotated[bool, typer.Option("--video/--no-video", help="An MP4 of the front view (OpenCV).")] = True,
     device: Annotated[str, typer.Option(help="cpu | cuda | auto")] = "cpu",
     threads: Annotated[int, typer.Option(help="CPU threads for torch / onnxruntime.")] = 1,
+    motion_up: Annotated[
+        str, typer.Option(help="SMPL-X subjects: the motion's up axis, z (AMASS) | y (the SMPL-X model's frame).")
+    ] = "z",
 ) -> None:
     """Drive a trained avatar with new motion: per frame a PLY by branch, a contact sheet and an MP4."""
     from commands.animate import animate_command
@@ -481,6 +484,7 @@ def animate(
         video=video,
         device=device,
         threads=threads,
+        motion_up=motion_up,
         console=_console() if STATE.verbosity >= 0 else None,
     )
 

@@ -54,20 +54,26 @@ class Avatar:
     providers: list[str]
 
 
-def body_model_of(shards: Path, cache_root: Path, canonical: np.ndarray) -> Any:
-    """The body model that posed a shards artifact's frames (the body artifact's recorded model and phenotype), checked
-    against the subject's canonical vertices (V, 3). anny only: another body is a one-line `FreeclothError`."""
+def body_model_of(shards: Path, cache_root: Path, canonical: np.ndarray, motion_up: str = "z") -> Any:
+    """The body model that posed a shards artifact's frames (the body artifact's recorded model and phenotype or SMPL-X
+    model file), checked against / built on the subject's canonical vertices (V, 3): anny (`AnnyBody`) or SMPL-X
+    (`SmplxPoser`, posed from AMASS-style motion in a `motion_up` "z" (AMASS) or "y" world)."""
     from pipeline.readers import shards_body_params
 
     params = shards_body_params(shards)
     if params is None:
         raise FreeclothError(f"{shards}: manifest.json: no body artifact recorded (preprocess the subject again)")
     name = str(params.get("model", "anny"))
+    if name == "smplx":
+        from pipeline.body.smplx_pose import load_smplx_poser
+
+        if params.get("model_path") is None:
+            raise FreeclothError(f"{shards}: body.model_path: not recorded (the SMPL-X model file is needed to pose)")
+        if motion_up not in ("z", "y"):
+            raise FreeclothError(f"--motion-up: expected z or y, got '{motion_up}'")
+        return load_smplx_poser(Path(str(params["model_path"])), canonical, "z" if motion_up == "z" else "y")
     if name != "anny":
-        raise FreeclothError(
-            f"{shards}: body.model: '{name}' subjects are posed from AMASS-style files, not anny poses "
-            "(--motion FILE.npz with poses (T, 165) or root_orient/pose_body/...)"
-        )
+        raise FreeclothError(f"{shards}: body.model: '{name}' cannot be posed by freecloth animate")
     from pipeline.body.anny import AnnyBody
 
     body = AnnyBody(phenotype=params.get("phenotype") or {}, cache_dir=cache_root)
@@ -85,6 +91,7 @@ def load_avatar(
     onnx_file: Path | None = None,
     device: str = "cpu",
     threads: int | None = 1,
+    motion_up: str = "z",
 ) -> Avatar:
     """Locate and load a run for animation (`model.eval.plan.load_run`; one-line errors for a missing run, checkpoint,
     shards or ONNX file)."""
@@ -99,7 +106,7 @@ def load_avatar(
         raise FreeclothError(f"--runtime: unknown runtime '{runtime}' (known: {', '.join(RUNTIMES)})")
     info = load_run(run, cache=cache)
     consts = SubjectConstants.load(info.shards)
-    body = body_model_of(info.shards, Path(cache.root), consts.canonical_vertices.numpy())
+    body = body_model_of(info.shards, Path(cache.root), consts.canonical_vertices.numpy(), motion_up)
     if runtime == "onnx":
         if onnx_file is None:
             raise FreeclothError("--runtime onnx: needs --onnx FILE.onnx (write one with: freecloth export-onnx RUN F)")
@@ -118,12 +125,19 @@ def load_avatar(
 
 
 def open_motion(motion: str, body: Any, frames: int | None, seed: int) -> Any:
-    """`walk` / `random` (generated, `frames` long, default 60) or a pose file (its first `frames` frames)."""
-    from pipeline.sources.motion import GENERATORS, Motion, generated_motion, read_pose_file
+    """`walk` / `random` (generated, `frames` long, default 60) or a pose file (its first `frames` frames): anny poses
+    for anny bodies, AMASS-style npz for SMPL-X ones."""
+    from pipeline.sources.motion import GENERATORS, Motion, generated_motion, read_amass_motion, read_pose_file
 
+    smplx = getattr(body, "name", "") == "smplx"
     if motion in GENERATORS:
+        if smplx:
+            raise FreeclothError(
+                f"--motion {motion}: the generators pose anny; SMPL-X subjects take an AMASS-style npz"
+            )
         return generated_motion(body, motion, 60 if frames is None else frames, seed)
-    m = read_pose_file(Path(motion).expanduser(), body.pose_dim)
+    path = Path(motion).expanduser()
+    m = read_amass_motion(path) if smplx else read_pose_file(path, body.pose_dim)
     if frames is None or frames >= m.n_frames:
         return m
     if frames < 1:
@@ -258,10 +272,12 @@ def animate_command(
     video: bool = True,
     device: str = "cpu",
     threads: int | None = 1,
+    motion_up: str = "z",
     console: Any | None = None,
 ) -> dict[str, Any]:
     """The `freecloth animate` command (see the module docstring). points: "all" (every output point), "eval" (the
-    FPS-reduced cloud of `freecloth eval`) or a count. Returns what ``animate.json`` holds plus "timings"."""
+    FPS-reduced cloud of `freecloth eval`) or a count; motion_up: the world up axis of an SMPL-X subject's AMASS-style
+    motion ("z", AMASS; "y", the SMPL-X model's frame). Returns what ``animate.json`` holds plus "timings"."""
     import torch
 
     from model.eval.exports import save_poisson_mesh, save_prediction_ply
@@ -271,7 +287,7 @@ def animate_command(
     if threads is not None:
         torch.set_num_threads(max(1, int(threads)))
     try:
-        av = load_avatar(Path(run), cache, runtime, onnx_file, device, threads)
+        av = load_avatar(Path(run), cache, runtime, onnx_file, device, threads, motion_up)
         mo = open_motion(motion, av.body, frames, seed)
         m_out = len(av.branch)
         n_keep = _points_arg(points, av.n_eval, m_out)

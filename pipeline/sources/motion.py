@@ -12,6 +12,13 @@ translation in metres; P = 3 · bones + 3 = 494 for anny's default rig):
   place) and ``random`` (the demo's seeded random poses as key poses every `RANDOM_KEY_EVERY` frames, joined by
   per-bone slerp and linear root translation).
 
+SMPL-X subjects take AMASS-style npz files (`read_amass_motion`): ``poses`` (T, 165) — 55 joints × 3 axis-angles in
+SMPL-X joint order: root, 21 body joints, jaw, left / right eye, 15 left-hand and 15 right-hand joints — or (T, 156)
+(SMPL-H: root, 21 body, 30 hand joints; jaw and eyes stay at rest), or the split keys ``root_orient`` (T, 3),
+``pose_body`` (T, 63) and optionally ``pose_hand`` (T, 90), ``pose_jaw`` (T, 3), ``pose_eye`` (T, 6); ``trans`` (T, 3)
+(optional: zeros); ``mocap_frame_rate`` or ``mocap_framerate`` (optional: 30). ``betas`` and ``gender`` are ignored:
+the trained subject's body shape is fixed. Each frame becomes the 168-d vector of `pipeline.body.smplx_pose`.
+
 A file's poses are read `chunk` rows at a time straight from the (possibly deflated) npz member, so a sequence longer
 than memory is never held whole. Errors are one line naming the file and the field.
 """
@@ -41,6 +48,7 @@ __all__ = [
     "Motion",
     "generated_motion",
     "npy_rows",
+    "read_amass_motion",
     "read_pose_file",
 ]
 
@@ -253,3 +261,69 @@ def random_motion(model: AnnyBody, frames: int, seed: int) -> np.ndarray:
     for c in range(3):
         out[:, model.pose_dim - 3 + c] = np.interp(t, t_keys, trans[:, c])
     return out.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------------ AMASS (SMPL-X)
+
+_SPLIT = (("root_orient", 3), ("pose_body", 63), ("pose_jaw", 3), ("pose_eye", 6), ("pose_hand", 90))
+
+
+def read_amass_motion(path: Path | str) -> Motion:
+    """An AMASS-style SMPL-X motion (see the module docstring) → `Motion` of (n, 168) float32 blocks: 55 × 3
+    axis-angles in SMPL-X joint order, then the root translation."""
+    p = Path(path)
+    if not p.is_file():
+        raise FreeclothError(f"{p}: motion file not found")
+    members = _npz_members(p)
+    fields: dict[str, _Member] = {}
+    if "poses" in members:
+        m = _member(p, members, "poses")
+        if len(m.shape) != 2 or m.shape[1] not in (165, 156) or m.dtype.kind != "f" or m.shape[0] < 1:
+            raise FreeclothError(f"{p}: poses: expected (T, 165) (SMPL-X) or (T, 156) (SMPL-H) float, got {m.shape}")
+        fields["poses"] = m
+    elif "root_orient" in members and "pose_body" in members:
+        for key, width in _SPLIT:
+            if key in members:
+                fields[key] = _member(p, members, key)
+                if fields[key].shape[1:] != (width,) or fields[key].dtype.kind != "f":
+                    raise FreeclothError(f"{p}: {key}: expected (T, {width}) float, got {fields[key].shape}")
+    else:
+        raise FreeclothError(f"{p}: poses: missing (expected 'poses' (T, 165) or 'root_orient' + 'pose_body')")
+    if "trans" in members:
+        fields["trans"] = _member(p, members, "trans")
+        if fields["trans"].shape[1:] != (3,) or fields["trans"].dtype.kind != "f":
+            raise FreeclothError(f"{p}: trans: expected (T, 3) float, got {fields['trans'].shape}")
+    lengths = {k: m.shape[0] for k, m in fields.items()}
+    if len(set(lengths.values())) != 1:
+        raise FreeclothError(f"{p}: frames: the arrays disagree in length ({lengths})")
+    n = next(iter(lengths.values()))
+    fps = _scalar(p, members, ("mocap_frame_rate", "mocap_framerate", "fps"), DEFAULT_FPS)
+
+    def read(chunk: int) -> Iterator[np.ndarray]:
+        streams = {k: _checked(npy_rows(m, chunk), p, k) for k, m in fields.items()}
+        for _ in range(0, n, chunk):
+            blocks = {k: next(it) for k, it in streams.items()}
+            yield _smplx_vectors(blocks, len(next(iter(blocks.values()))))
+
+    return Motion(p.stem, n, fps, f"{p} (AMASS-style SMPL-X)", read)
+
+
+def _smplx_vectors(blocks: dict[str, np.ndarray], n: int) -> np.ndarray:
+    """(n, 168) float32 SMPL-X pose vectors from one block of each field."""
+    out = np.zeros((n, 168), np.float32)
+    if "poses" in blocks:
+        q = blocks["poses"]
+        if q.shape[1] == 165:
+            out[:, :165] = q
+        else:  # SMPL-H: root + 21 body joints, then 15 + 15 hand joints (SMPL-X joints 25-54)
+            out[:, :66] = q[:, :66]
+            out[:, 75:165] = q[:, 66:156]
+    else:
+        out[:, 0:3] = blocks["root_orient"]
+        out[:, 3:66] = blocks["pose_body"]
+        for key, start in (("pose_jaw", 66), ("pose_eye", 69), ("pose_hand", 75)):
+            if key in blocks:
+                out[:, start : start + blocks[key].shape[1]] = blocks[key]
+    if "trans" in blocks:
+        out[:, 165:] = blocks["trans"]
+    return out
