@@ -254,3 +254,89 @@ def test_animate_writes_frames_sheet_video_and_guards_the_folder(
         animate_command(run, "walk", cache, out=tmp_path / "p", frames=1, points="many")
     with pytest.raises(FreeclothError, match="--runtime onnx: needs --onnx"):
         animate_command(run, "walk", cache, out=tmp_path / "o", frames=1, runtime="onnx")
+
+
+# ------------------------------------------------------------------------------------------------- AMASS, SMPL-X
+
+
+def _fake_smplx(tmp_path: Path, n_v: int = 120) -> tuple[Path, np.ndarray, np.ndarray]:
+    """A small SMPL-X-like model file (random body, every vertex on one joint, J_regressor = mean of its vertices'
+    positions per joint) and the canonical body in freecloth axes. Returns (file, canonical_f (V, 3), joint (V,))."""
+    from pipeline.body.smplx import SMPLX_JOINTS, SMPLX_PARENTS, SMPLX_TO_FREECLOTH
+
+    rng = np.random.default_rng(0)
+    canon_s = rng.normal(size=(n_v, 3)).astype(np.float32) * 0.3
+    joint = np.concatenate([np.arange(SMPLX_JOINTS), rng.integers(0, SMPLX_JOINTS, n_v - SMPLX_JOINTS)])
+    weights = np.zeros((n_v, SMPLX_JOINTS), np.float32)
+    weights[np.arange(n_v), joint] = 1.0
+    jr = weights.T / weights.sum(0)[:, None]
+    kintree = np.stack([SMPLX_PARENTS, np.arange(SMPLX_JOINTS)]).astype(np.int64)
+    path = tmp_path / "SMPLX_NEUTRAL.npz"
+    np.savez(path, J_regressor=jr, weights=weights, kintree_table=kintree, v_template=canon_s)
+    return path, (canon_s.astype(np.float64) @ SMPLX_TO_FREECLOTH.T).astype(np.float32), joint
+
+
+def test_amass_files_read_in_every_layout(tmp_path: Path) -> None:
+    from pipeline.sources.motion import read_amass_motion
+
+    rng = np.random.default_rng(1)
+    poses = rng.normal(size=(5, 165)).astype(np.float32) * 0.2
+    trans = rng.normal(size=(5, 3)).astype(np.float32)
+    np.savez(tmp_path / "full.npz", poses=poses, trans=trans, mocap_frame_rate=np.float64(120), betas=np.zeros(16))
+    m = read_amass_motion(tmp_path / "full.npz")
+    full = np.concatenate(list(m.chunks(2)))
+    assert (m.n_frames, m.fps) == (5, 120.0) and full.shape == (5, 168)
+    assert np.array_equal(full[:, :165], poses) and np.array_equal(full[:, 165:], trans)
+    split = {
+        "root_orient": poses[:, :3], "pose_body": poses[:, 3:66], "pose_jaw": poses[:, 66:69],
+        "pose_eye": poses[:, 69:75], "pose_hand": poses[:, 75:],
+    }  # fmt: skip
+    np.savez(tmp_path / "split.npz", trans=trans, mocap_framerate=np.float64(60), **split)
+    s = read_amass_motion(tmp_path / "split.npz")
+    assert s.fps == 60.0 and np.array_equal(np.concatenate(list(s.chunks(3))), full)
+    smplh = np.concatenate([poses[:, :66], poses[:, 75:]], axis=1)  # (T, 156): no jaw / eyes
+    np.savez(tmp_path / "smplh.npz", poses=smplh)
+    h = np.concatenate(list(read_amass_motion(tmp_path / "smplh.npz").chunks()))
+    assert np.array_equal(h[:, :66], poses[:, :66]) and np.array_equal(h[:, 75:165], poses[:, 75:])
+    assert not h[:, 66:75].any() and not h[:, 165:].any()
+    np.savez(tmp_path / "wide.npz", poses=np.zeros((3, 160), np.float32))
+    with pytest.raises(FreeclothError, match=r"wide\.npz: poses: expected \(T, 165\)"):
+        read_amass_motion(tmp_path / "wide.npz")
+    np.savez(tmp_path / "ragged.npz", poses=poses, trans=trans[:4])
+    with pytest.raises(FreeclothError, match=r"ragged\.npz: frames: the arrays disagree"):
+        read_amass_motion(tmp_path / "ragged.npz")
+
+
+def test_smplx_posing_is_lbs_about_the_joints(tmp_path: Path) -> None:
+    from pipeline.body.smplx import SMPLX_TO_FREECLOTH
+    from pipeline.body.smplx_pose import SMPLX_POSE_DIM, load_smplx_poser
+    from pipeline.sources.demo.rotations import rotvec_to_matrix
+
+    path, canon_f, joint = _fake_smplx(tmp_path)
+    poser = load_smplx_poser(path, canon_f)
+    a = SMPLX_TO_FREECLOTH
+    canon_s = canon_f.astype(np.float64) @ a  # rows: A^T c_f
+    joints = np.stack([canon_s[joint == j].mean(0) for j in range(55)])
+    rest = poser.pose(np.zeros(SMPLX_POSE_DIM))
+    assert np.allclose(rest.vertices, canon_s, atol=1e-6)  # AMASS's zero pose: the Y-up body lying in a Z-up world
+    pose = np.zeros(SMPLX_POSE_DIM)
+    pose[:3] = (np.pi / 2, 0, 0)  # stands it up: R_x(90°) = A, about the root joint
+    pose[3 * 4 : 3 * 4 + 3] = (0.4, -0.2, 0.1)  # and bends the left knee
+    pose[-3:] = (0.1, 0.2, 0.3)
+    out = poser.pose(pose)
+    root, knee = joints[0], joints[4]
+    up = canon_s @ a.T - root @ a.T + root + pose[-3:]
+    on_root = joint == 0
+    assert np.allclose(out.vertices[on_root], up[on_root], atol=1e-5)
+    r_knee = a @ rotvec_to_matrix(pose[12:15])  # its ancestors (hip) do not rotate: it turns about its rest joint
+    on_knee = joint == 4
+    expect = (canon_s[on_knee] - knee) @ r_knee.T + (knee - root) @ a.T + root + pose[-3:]
+    assert np.allclose(out.vertices[on_knee], expect, atol=1e-5)
+    homo = np.concatenate([canon_f, np.ones((len(canon_f), 1))], axis=1)
+    assert np.allclose(np.einsum("vij,vj->vi", out.transforms, homo)[:, :3], out.vertices, atol=1e-5)
+    y_up = load_smplx_poser(path, canon_f, world_up="y").pose(np.zeros(SMPLX_POSE_DIM))
+    assert np.allclose(y_up.vertices, canon_f, atol=1e-6)  # in the model's own frame the zero pose is the canonical
+    (tmp_path / "bad").mkdir()
+    np.savez(tmp_path / "bad" / "SMPLX_NEUTRAL.npz", weights=np.zeros((3, 55)))
+    with pytest.raises(FreeclothError, match="missing key 'J_regressor'"):
+        load_smplx_poser(tmp_path / "bad", canon_f)
