@@ -466,6 +466,9 @@ def animate(
     motion_up: Annotated[
         str, typer.Option(help="SMPL-X subjects: the motion's up axis, z (AMASS) | y (the SMPL-X model's frame).")
     ] = "z",
+    export: Annotated[
+        Path | None, typer.Option(help="Also one self-contained FILE.html playing the sequence offline (a time bar).")
+    ] = None,
 ) -> None:
     """Drive a trained avatar with new motion: per frame a PLY by branch, a contact sheet and an MP4."""
     from commands.animate import animate_command
@@ -485,6 +488,7 @@ def animate(
         device=device,
         threads=threads,
         motion_up=motion_up,
+        export_html=export,
         console=_console() if STATE.verbosity >= 0 else None,
     )
 

@@ -255,6 +255,57 @@ class _Video:
         return False
 
 
+class _HtmlRecorder:
+    """The animation as `freecloth view`'s offline HTML: one point cloud coloured by branch, updated in place per frame
+    with a 1 / fps pause between frames (viser's embedded playback: a time bar; nothing fetched). Holds every frame
+    in memory until `save` (viser's serializer keeps the whole recording; about 0.6 MB per 50k-point frame)."""
+
+    def __init__(self, fps: float) -> None:
+        from commands.viewer import POINT_SIZE, _make_server
+
+        self.server = _make_server(0)
+        self.server.scene.set_up_direction("+z")
+        self.rec = self.server.get_scene_serializer()
+        self.node: Any = None
+        self.fps, self.size, self.frames = fps, POINT_SIZE, 0
+
+    def add(self, points: np.ndarray, colors: np.ndarray) -> None:
+        if self.node is None:
+            import math
+
+            from commands.viewer import FOV_DEG
+
+            lo, hi = points.min(0), points.max(0)
+            c, h = (lo + hi) / 2.0, float(hi[2] - lo[2])
+            cam = self.server.initial_camera
+            cam.fov = math.radians(FOV_DEG)
+            cam.look_at = tuple(float(x) for x in c)
+            cam.position = (float(c[0]), float(c[1] - 1.2 * h / math.tan(math.radians(FOV_DEG) / 2)), float(c[2]))
+            cam.up = (0.0, 0.0, 1.0)
+            self.node = self.server.scene.add_point_cloud(
+                "/prediction", points, colors, point_size=self.size, point_shape="rounded"
+            )
+        else:
+            self.rec.insert_sleep(1.0 / self.fps)
+            with self.server.atomic():
+                self.node.points = points
+                self.node.colors = colors
+        self.server.flush()
+        self.frames += 1
+
+    def save(self, path: Path) -> None:
+        from pipeline.engine.io import atomic_write_text
+
+        if self.frames > 1:
+            self.rec.insert_sleep(1.0 / self.fps)
+        atomic_write_text(path, self.rec.as_html())
+
+    def close(self) -> None:
+        from commands.viewer import _stop_server
+
+        _stop_server(self.server)
+
+
 # ---------------------------------------------------------------------------------------------------------- command
 
 
@@ -273,11 +324,14 @@ def animate_command(
     device: str = "cpu",
     threads: int | None = 1,
     motion_up: str = "z",
+    export_html: Path | None = None,
     console: Any | None = None,
 ) -> dict[str, Any]:
     """The `freecloth animate` command (see the module docstring). points: "all" (every output point), "eval" (the
-    FPS-reduced cloud of `freecloth eval`) or a count; motion_up: the world up axis of an SMPL-X subject's AMASS-style
-    motion ("z", AMASS; "y", the SMPL-X model's frame). Returns what ``animate.json`` holds plus "timings"."""
+    FPS-reduced cloud of `freecloth eval`) or a count; export_html: also `freecloth view`'s offline HTML of the
+    sequence (a time bar; the file must be new, or one this command wrote into `out` before); motion_up: the world up
+    axis of an SMPL-X subject's AMASS-style motion ("z", AMASS; "y", the SMPL-X model's frame). Returns what
+    ``animate.json`` holds plus "timings"."""
     import torch
 
     from model.eval.exports import save_poisson_mesh, save_prediction_ply
@@ -293,6 +347,7 @@ def animate_command(
         n_keep = _points_arg(points, av.n_eval, m_out)
         dst = Path(out) if out is not None else Path(run) / f"animate-{mo.name}"
         old = prepare_out_dir(dst)
+        html = _html_target(export_html, dst, old)
         dst.mkdir(parents=True, exist_ok=True)
         branch_t = torch.from_numpy(av.branch)
         sheet_at = set(sheet_indices(mo.n_frames))
@@ -301,6 +356,7 @@ def animate_command(
         counts = {"unclothed": 0, "deformed": 0, "generated": 0}
         tm = {"pose": 0.0, "predict": 0.0, "reduce": 0.0, "write": 0.0, "mesh": 0.0, "render": 0.0}
         cam, vid = None, None
+        recorder = _HtmlRecorder(mo.fps) if html is not None else None
         t_start = time.perf_counter()
         with _progress(console, mo) as bar:
             task = bar.add_task("animate", total=mo.n_frames, fps="")
@@ -334,6 +390,8 @@ def animate_command(
                             vid.write(img)
                         if i in sheet_at:
                             tiles.append((i, img))
+                    if recorder is not None:
+                        recorder.add(pred.points, _branch_rgb(pred.branch))
                     t6 = time.perf_counter()
                     for code, key in enumerate(counts):
                         counts[key] = int((pred.branch == code).sum())
@@ -345,6 +403,13 @@ def animate_command(
         n = i
         if vid is not None and vid.close():
             files.append("animation.mp4")
+        if recorder is not None and html is not None:
+            try:
+                recorder.save(html)
+            finally:
+                recorder.close()
+            if html.parent.resolve() == dst.resolve():
+                files.append(html.name)
         save_png(dst / "contact.png", contact_sheet(tiles))
         files.append("contact.png")
         for name in old:  # what an earlier animation here wrote and this one did not
@@ -361,6 +426,7 @@ def animate_command(
             "motion": {"name": mo.name, "source": mo.source, "frames": n, "fps": mo.fps, "seed": seed},
             "runtime": runtime,
             "onnx": str(onnx_file) if onnx_file is not None else None,
+            "html": str(html) if html is not None else None,
             "points_per_frame": int(min(n_keep, m_out)),
             "output_points": m_out,
             "branch_counts": counts,
@@ -384,6 +450,26 @@ def animate_command(
         return {**doc, "out_dir": str(dst), "timings": timings}
     finally:
         torch.set_num_threads(previous)
+
+
+def _branch_rgb(branch: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 branch colours of `model.eval.exports.BRANCH_COLORS`."""
+    from model.eval.exports import BRANCH_COLORS
+
+    return np.asarray([BRANCH_COLORS[b] for b in range(3)], np.uint8)[branch]
+
+
+def _html_target(export_html: Path | None, dst: Path, old: list[str]) -> Path | None:
+    """--export FILE.html, checked: a .html name that does not exist yet, or one this command wrote into `dst`
+    before (listed in its ``animate.json``: `old`)."""
+    if export_html is None:
+        return None
+    p = Path(export_html).expanduser()
+    if p.suffix.lower() not in (".html", ".htm"):
+        raise FreeclothError(f"--export: {p}: expected a .html file name")
+    if p.exists() and not (p.parent.resolve() == dst.resolve() and p.name in old):
+        raise FreeclothError(f"--export: {p}: exists (freecloth writes only new files, or its own in --out)")
+    return p
 
 
 def _points_arg(points: str, n_eval: int, m: int) -> int:
