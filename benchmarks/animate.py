@@ -36,16 +36,18 @@ from pipeline.engine.cache import Cache
 from pipeline.subject import find_subject
 
 
-def median_seconds(fn, frames, reps: int) -> float:  # type: ignore[no-untyped-def]
-    """Median wall seconds of fn(verts, transform) over `reps` frames (cycling through `frames`), after one warm-up."""
+def median_seconds(fn, frames, reps: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Median (wall, process CPU) seconds of fn(verts, transform) over `reps` frames (cycling through `frames`),
+    after one warm-up. On a shared machine the CPU seconds depend much less on the other jobs than the wall time."""
     fn(*frames[0])
-    times = []
+    wall, cpu = [], []
     for k in range(reps):
         v, t = frames[k % len(frames)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn(v, t)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main() -> None:
@@ -94,11 +96,12 @@ def main() -> None:
                     if dev.type == "cuda":
                         torch.cuda.synchronize()
 
-                t_eager = median_seconds(eager, frames_t, args.reps)
-                t_ort = median_seconds(ort, frames_np, args.reps)
+                we, ce = median_seconds(eager, frames_t, args.reps)
+                wo, co = median_seconds(ort, frames_np, args.reps)
                 print(
-                    f"| {preset} | {threads} | {model.n_output_points:,} | {1e3 * t_eager:.0f} ({1 / t_eager:.2f}) | "
-                    f"{1e3 * t_ort:.0f} ({1 / t_ort:.2f}) | {t_eager / t_ort:.2f}x | {chk.max_abs_diff_points_m:.1e} |",
+                    f"| {preset} | {threads} | {model.n_output_points:,} | {1e3 * we:.0f} ({1 / we:.2f}), "
+                    f"{1e3 * ce:.0f} | {1e3 * wo:.0f} ({1 / wo:.2f}), {1e3 * co:.0f} | {we / wo:.2f}x, {ce / co:.2f}x "
+                    f"| {chk.max_abs_diff_points_m:.1e} |",
                     flush=True,
                 )
             print(f"  ({preset}: {model.parameter_counts()['networks']:,} network parameters, ONNX {size_mb:.1f} MB)")
@@ -107,7 +110,7 @@ def main() -> None:
 
         body = AnnyBody(cache_dir=Path(args.cache_dir).expanduser())
         pose = body.rest_pose()
-        t_pose = median_seconds(lambda p, _: body.pose(p), [(pose, None)], args.reps)
+        t_pose, _ = median_seconds(lambda p, _: body.pose(p), [(pose, None)], args.reps)
         print(f"AnnyBody.pose: {1e3 * t_pose:.1f} ms per frame")
     print(f"load at the end {os.getloadavg()[0]:.1f}")
 
