@@ -74,7 +74,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, onnxruntime {__import__('onnxruntime').__version__}, {os.cpu_count()} CPUs")
     print()
     print(
-        "| preset | threads | output points | torch eager ms (FPS) | onnxruntime ms (FPS) | ORT / eager | max diff m |"
+        "| preset | threads | output points | torch eager: wall ms (FPS), CPU ms | onnxruntime: wall ms (FPS), CPU ms "
+        "| ORT speed-up: wall, CPU | max diff m |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:

@@ -2,7 +2,7 @@
 
 anny subjects take anny's own flat pose vectors (``pipeline.sources.demo.poses``: ``pose[3j:3j+3]`` axis-angle of
 bone j relative to its parent and to the rest A-pose, in world axes (Z up, facing -Y), ``pose[-3:]`` the root
-translation in metres; P = 3 · bones + 3 = 494 for anny's default rig):
+translation in metres; P = 3 · 104 bones + 3 = 315 for anny's default rig):
 
 * an ``.npz`` with ``poses`` (T, P) float — the sequence — and optionally ``fps`` (scalar; default 30); or with
   ``pose`` (P,): one frame, which is the layout of the frames artifact's ``frames/<id>.npz`` (so a preprocessed frame
