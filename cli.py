@@ -154,7 +154,7 @@ def preprocess_subject(
     subject: Annotated[str, typer.Argument(help="Subject id (manifests/ID.yaml) or a manifest path.")],
     until: Annotated[str, typer.Option(help="Last stage to build.")] = "shards",
     force: Annotated[list[str] | None, typer.Option("--force", help="Re-run this stage and its downstream.")] = None,
-    workers: Annotated[int, typer.Option(help="Processes for per-frame work.")] = 2,
+    workers: Annotated[int, typer.Option(min=1, help="Processes for per-frame work.")] = 2,
     executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
     ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP, envvar="RAY_ADDRESS")] = None,
 ) -> None:
@@ -171,7 +171,7 @@ def preprocess_all(
     ] = None,
     until: Annotated[str, typer.Option(help="Last stage to build.")] = "shards",
     force: Annotated[list[str] | None, typer.Option("--force", help="Re-run this stage and its downstream.")] = None,
-    workers: Annotated[int, typer.Option(help="Processes for per-frame work (local Ray: its CPUs).")] = 2,
+    workers: Annotated[int, typer.Option(min=1, help="Processes for per-frame work (local Ray: its CPUs).")] = 2,
     executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
     ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP, envvar="RAY_ADDRESS")] = None,
 ) -> None:
@@ -319,7 +319,7 @@ def train(
         str, typer.Option(help="official | paper | ours | tiny (python -m model.train.presets)")
     ] = "tiny",
     config: Annotated[Path | None, typer.Option(help="YAML/JSON file overriding config fields.")] = None,
-    epochs: Annotated[int | None, typer.Option(help="Override the number of epochs.")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1, help="Override the number of epochs.")] = None,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the run's last checkpoint.")] = False,
     ablation: Annotated[str | None, typer.Option(help="deform-only: no generator (the paper's Ours*).")] = None,
@@ -327,7 +327,7 @@ def train(
         Path | None, typer.Option(help="Run directory (default: <cache>/runs/<subject>-<preset>).")
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Build the model, print parameter counts, exit.")] = False,
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="Random seed (0 … 2³² − 1).")] = 0,
     amp: Annotated[
         bool | None, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (default: the preset's, off).")
     ] = None,
@@ -336,7 +336,8 @@ def train(
     ] = "local",
     ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP, envvar="RAY_ADDRESS")] = None,
     workers: Annotated[
-        int, typer.Option(help="Processes for per-frame preprocessing; with Ray also the training task's CPUs.")
+        int,
+        typer.Option(min=1, help="Processes for per-frame preprocessing; with Ray also the training task's CPUs."),
     ] = 2,
 ) -> None:
     """Train FreeCloth on SUBJECT's shards (preprocessing whatever is missing first). Several processes / GPUs:
@@ -378,12 +379,15 @@ def eval_(
     split: Annotated[str, typer.Option(help="train | test")] = "test",
     compare: Annotated[Path | None, typer.Option(help="A second run to print side by side.")] = None,
     mesh: Annotated[bool, typer.Option("--mesh", help="Also export screened-Poisson meshes.")] = False,
-    frames: Annotated[int | None, typer.Option(help="Evaluate only the first N frames.")] = None,
+    frames: Annotated[int | None, typer.Option(min=1, help="Evaluate only the first N frames.")] = None,
     protocol: Annotated[
         str, typer.Option(help="official | paper | both (= official,paper): CD/NML forms and renders")
     ] = "both",
     resolution: Annotated[
-        int | None, typer.Option(help="Render size in px for every protocol (default: official 1024, paper 512).")
+        int | None,
+        typer.Option(
+            min=16, max=8192, help="Render size in px for every protocol (default: official 1024, paper 512)."
+        ),
     ] = None,
     splat: Annotated[
         str | None, typer.Option(help="Point radius in px or 'auto' (default: official 2.5, paper auto).")
@@ -414,12 +418,14 @@ def eval_(
 def view(
     target: Annotated[str, typer.Argument(help="A training run directory, a shards artifact, or a subject.")],
     split: Annotated[str | None, typer.Option(help="train | test (default: test when the shards have it).")] = None,
-    frame: Annotated[int, typer.Option(help="Index of the first frame shown (in the split).")] = 0,
-    port: Annotated[int, typer.Option(help="Port on 127.0.0.1 (taken: the next free one; 0: any).")] = 8080,
+    frame: Annotated[int, typer.Option(min=0, help="Index of the first frame shown (in the split).")] = 0,
+    port: Annotated[
+        int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (taken: the next free one; 0: any).")
+    ] = 8080,
     export: Annotated[
         Path | None, typer.Option(help="Write one self-contained FILE.html (plays offline, no server) and exit.")
     ] = None,
-    frames: Annotated[int | None, typer.Option(help="--export: only N frames from --frame on.")] = None,
+    frames: Annotated[int | None, typer.Option(min=1, help="--export: only N frames from --frame on.")] = None,
     layout: Annotated[str, typer.Option(help="side-by-side | overlay")] = "side-by-side",
     colors: Annotated[str, typer.Option(help="labels | normals")] = "labels",
     layers: Annotated[
@@ -460,7 +466,23 @@ def error_line(exc: BaseException) -> str:
         last = [ln for ln in text.splitlines() if ln.startswith((name, type(exc).__qualname__ + ": "))]
         if last:
             text = last[-1].split(": ", 1)[1]
-    return " ".join(text.split())
+    return short_line(text)
+
+
+LONG_WORD = 80  # characters: longer runs without a space (an echoed id, a path of a fuzzer's) are cut
+MAX_LINE = 400
+
+
+def short_line(text: str) -> str:
+    """`text` as one short line: whitespace collapsed, each run of more than LONG_WORD non-space characters cut in
+    the middle (saying how long it was), then the line cut at MAX_LINE; field names, early in a line, stay."""
+
+    def cut(m: re.Match[str]) -> str:
+        w = m.group()
+        return f"{w[:40]}…({len(w)} chars)…{w[-20:]}"
+
+    line = re.sub(rf"\S{{{LONG_WORD + 1},}}", cut, " ".join(text.split()))
+    return line if len(line) <= MAX_LINE else line[: MAX_LINE - 1] + "…"
 
 
 def environment_error(exc: OSError) -> str | None:
@@ -473,16 +495,42 @@ def environment_error(exc: OSError) -> str | None:
     if code not in ENVIRONMENT_ERRNOS:
         return None
     where = exc.filename or "freecloth"
-    return f"{where}: {os.strerror(code)}"
+    return short_line(f"{where}: {os.strerror(code)}")
+
+
+def _signal(signum: int, frame: Any) -> None:
+    from pipeline.errors import interrupt
+
+    raise interrupt(signum)
 
 
 def main() -> None:
-    """Entry point: user errors become one line on stderr and exit 1 (``--debug`` shows the traceback)."""
-    from pipeline.errors import FreeclothError
+    """Entry point: user errors become one line on stderr and exit 1 (``--debug`` shows the traceback), usage errors
+    one line and exit 2; Ctrl-C and SIGTERM one line saying what was interrupted, what was kept and what to run next
+    (exit 130 / 143)."""
+    import signal
+
+    from pipeline.errors import FreeclothError, Terminated, interrupt_line, last_interrupt
 
     t0 = time.perf_counter()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _signal)
+    code: Any = 0
     try:
-        app()  # standalone: typer turns usage errors into exit 2 and typer.Exit into its code
+        # usage errors and Exit come back here; typer turns a KeyboardInterrupt into 130 (`last_interrupt` has it)
+        code = app(standalone_mode=False)
+    except KeyboardInterrupt as e:
+        if STATE.debug:
+            raise
+        code = 130
+        _LAST_SEEN.append(e)
+    except typer.TyperException as e:  # usage: an unknown option, a bad type or range
+        if STATE.debug:
+            raise
+        print(f"error: {short_line(getattr(e, 'format_message', e.__str__)())}", file=sys.stderr)
+        sys.exit(getattr(e, "exit_code", 2))
+    except typer.Abort:
+        sys.exit(1)
     except FreeclothError as e:
         if STATE.debug:
             raise
@@ -497,6 +545,14 @@ def main() -> None:
     finally:
         if STATE.verbosity > 0:
             print(f"[{time.perf_counter() - t0:.2f} s]", file=sys.stderr)
+    if code == 130:
+        exc = _LAST_SEEN[-1] if _LAST_SEEN else last_interrupt() or KeyboardInterrupt()
+        print(f"\n{interrupt_line(exc)}", file=sys.stderr)
+        sys.exit(143 if isinstance(exc, Terminated) else 130)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+_LAST_SEEN: list[BaseException] = []
 
 
 if __name__ == "__main__":

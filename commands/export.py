@@ -17,12 +17,13 @@ artifact manifest on the way. The same artifacts give a byte-identical folder.
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import hashlib
 import json
 import os
 import shutil
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,9 +33,12 @@ import yaml
 
 from pipeline.engine.cache import MANIFEST, Artifact, Cache
 from pipeline.engine.io import atomic_write_text, fsync_dir
-from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.engine.owned import dead_writer, foreign, names_line, tree
+from pipeline.engine.tmpnames import tmp_name
+from pipeline.errors import ArtifactError, FreeclothError, interrupt_note
 
 CHECKSUMS = "SHA256SUMS"
+MARKER = ".freecloth-export.json"  # what wrote the folder and every file it wrote (size, sha256): see _owned_export
 TABLES = ("frames", "body", "verts", "scan")
 
 TABLE_DOCS = {
@@ -126,6 +130,7 @@ class ExportResult:
     files: int
     bytes: int
     seconds: float
+    kept: Path | None = None  # files that appeared in the replaced export during the export: kept in this folder
 
 
 def _copy_hashed(src: Path, dst: Path, expected: str | None) -> str:
@@ -277,12 +282,104 @@ def dataset_card(subject: Any, arts: dict[str, Artifact], root: Path) -> str:
     return "".join(out)
 
 
-def _prepare_target(out_dir: Path, force: bool) -> None:
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        if not force:
-            raise FreeclothError(f"{out_dir}: exists and is not empty (pass --force to replace it)")
-        if not (out_dir / CHECKSUMS).is_file():
-            raise FreeclothError(f"{out_dir}: not a freecloth export (no {CHECKSUMS}); refusing to replace it")
+def _owned_export(root: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """(the export marker of `root`, None) when every file in `root` is one this freecloth export wrote, unchanged;
+    else (marker or None, what is not: the one-line reason)."""
+    marker = root / MARKER
+    if not marker.is_file() or marker.is_symlink():
+        return None, f"not a freecloth export (no {MARKER}); it holds {names_line(foreign(root, ()))}"
+    try:
+        data = json.loads(marker.read_text())
+        files = data["files"] if data.get("freecloth") == "export" else None
+        if not isinstance(files, dict):
+            raise TypeError
+        sizes = {str(k): int(v["size"]) for k, v in files.items()}
+        shas = {str(k): str(v["sha256"]) for k, v in files.items()}
+    except (ValueError, TypeError, KeyError, AttributeError, UnicodeDecodeError):
+        return None, f"{MARKER}: unreadable, so which files freecloth wrote is unknown"
+    extra = foreign(root, (*sizes, MARKER, CHECKSUMS))
+    if extra:
+        return data, f"holds files freecloth did not write: {names_line(extra)}"
+    changed = []
+    for rel in sizes:
+        p = root / rel
+        if p.is_file() and (p.stat().st_size != sizes[rel] or _sha(p) != shas[rel]):
+            changed.append(rel)
+    sums = root / CHECKSUMS
+    if sums.is_file() and sums.read_bytes() != _checksums(root, sorted(sizes), shas).encode():
+        changed.append(CHECKSUMS)
+    if changed:
+        return data, f"files changed since freecloth wrote them: {names_line(changed)}"
+    return data, None
+
+
+def _checksums(root: Path, rels: list[str], shas: dict[str, str]) -> str:
+    """SHA256SUMS of an export: every file but itself (the marker, hashed from `root`, included)."""
+    rows = {**shas, MARKER: _sha(root / MARKER)}
+    return "".join(f"{rows[r]}  {r}\n" for r in sorted({*rels, MARKER}))
+
+
+def _prepare_target(out_dir: Path, force: bool) -> dict[str, Any] | None:
+    """Check that `out_dir` may be written: missing, empty, or (with `force`) an unchanged earlier export, whose
+    marker is returned. Anything else in it is the user's: refused, whatever the flags."""
+    if out_dir.is_symlink() or (out_dir.exists() and not out_dir.is_dir()):
+        raise FreeclothError(f"{out_dir}: exists and is not a folder; choose another DIR")
+    if not out_dir.exists() or not any(out_dir.iterdir()):
+        return None
+    marker, problem = _owned_export(out_dir)
+    if problem is not None:
+        raise FreeclothError(f"{out_dir}: {problem}: freecloth replaces only its own export (choose another DIR)")
+    if not force:
+        what = (marker or {}).get("subject", "?")
+        raise FreeclothError(f"{out_dir}: holds an earlier export of {what} (pass --force to replace it)")
+    return marker
+
+
+def clean_leftovers(out_dir: Path) -> list[Path]:
+    """Remove the temp folders an interrupted export of `out_dir` left beside it (``.DIR.tmp-…``, ``.DIR.old-…``,
+    named after a process of this host that is gone; only those holding an export marker). Returns them."""
+    removed = []
+    if not out_dir.parent.is_dir():
+        return removed
+    for p in sorted(out_dir.parent.glob(f".{glob.escape(out_dir.name)}.*-@*")):
+        kind = p.name[len(out_dir.name) + 2 :].split("-", 1)[0]
+        if kind not in ("tmp", "old") or p.is_symlink() or not p.is_dir() or not dead_writer(p.name):
+            continue
+        if not (p / MARKER).is_file():
+            continue
+        _remove_export_folder(p, whole=kind == "tmp")
+        removed.append(p)
+    return removed
+
+
+def _remove_export_folder(p: Path, whole: bool) -> bool:
+    """Delete an export folder freecloth wrote: `whole` (an unfinished temp folder, ours entirely) or only the files
+    its marker lists that still hold what it wrote, then its emptied folders. True when nothing is left."""
+    if whole:
+        shutil.rmtree(p, ignore_errors=True)
+        return not p.exists()
+    marker, _ = _owned_export(p)
+    files: dict[str, Any] = (marker or {}).get("files") or {}
+    ours = [r for r, e in files.items() if _unchanged(p / r, e)]
+    sums = p / CHECKSUMS
+    expected = _checksums(p, sorted(files), {r: e["sha256"] for r, e in files.items()}) if marker else None
+    if expected is not None and sums.is_file() and sums.read_bytes() == expected.encode():
+        ours.append(CHECKSUMS)
+    for rel in ours:
+        (p / rel).unlink()
+    _, dirs, _ = tree(p)
+    for d in sorted(dirs, key=lambda d: -d.count("/")):
+        with contextlib.suppress(OSError):  # not empty: something not ours, kept
+            (p / d).rmdir()
+    if foreign(p, ()) == [MARKER]:  # the marker goes last, once nothing it speaks for is left
+        (p / MARKER).unlink()
+    with contextlib.suppress(OSError):
+        p.rmdir()
+    return not p.exists()
+
+
+def _unchanged(p: Path, entry: dict[str, Any]) -> bool:
+    return p.is_file() and not p.is_symlink() and p.stat().st_size == int(entry["size"]) and _sha(p) == entry["sha256"]
 
 
 def export_subject(cache: Cache, subject: Any, out_dir: Path, force: bool = False, console: Any = None) -> ExportResult:
@@ -291,6 +388,7 @@ def export_subject(cache: Cache, subject: Any, out_dir: Path, force: bool = Fals
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir).expanduser().absolute()
+    clean_leftovers(out_dir)
     _prepare_target(out_dir, force)
     plan = PIPELINE.plan(subject, ["shards"])
     arts: dict[str, Artifact] = {}
@@ -302,10 +400,13 @@ def export_subject(cache: Cache, subject: Any, out_dir: Path, force: bool = Fals
             )
         arts[ps.stage.name] = a
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = out_dir.parent / tmp_name(f".{out_dir.name}.tmp")
     tmp.mkdir()
+    identity = {"freecloth": "export", "format": 1, "subject": subject.id, "keys": {n: a.key for n, a in arts.items()}}
     try:
-        with cache.reading(arts["shards"].key), cache.reading(arts["cutmap"].key):  # gc leaves them alone meanwhile
+        # the marker first: a temp folder left by kill -9 is provably ours (the next export or gc removes it)
+        atomic_write_text(tmp / MARKER, json.dumps({**identity, "freecloth": "export-unfinished"}) + "\n")
+        with cache.outside_tmp(tmp, MARKER), cache.reading(arts["shards"].key), cache.reading(arts["cutmap"].key):
             if any(cache.get(n, a.key) is None for n, a in arts.items()):
                 raise FreeclothError(f"{subject.id}: an artifact was removed while exporting; run it again")
             copies = [(arts["shards"].path / rel, tmp / rel, e) for rel, e in arts["shards"].manifest["files"].items()]
@@ -314,20 +415,26 @@ def export_subject(cache: Cache, subject: Any, out_dir: Path, force: bool = Fals
             _copy_all(copies, console)
             for name, a in arts.items():
                 _copy_hashed(a.path / MANIFEST, tmp / "provenance" / f"{name}.json", None)
-        manifest_yaml = yaml.safe_dump(subject.model_dump(mode="json", exclude_defaults=False), sort_keys=False)
-        atomic_write_text(tmp / "manifest" / f"{subject.id}.yaml", manifest_yaml)
-        atomic_write_text(tmp / "README.md", dataset_card(subject, arts, tmp))
-        files = sorted(p for p in tmp.rglob("*") if p.is_file())
-        sums = "".join(f"{_sha(p)}  {p.relative_to(tmp).as_posix()}\n" for p in files)
-        atomic_write_text(tmp / CHECKSUMS, sums)
-        for d in {p.parent for p in files} | {tmp}:
-            fsync_dir(d)
-        _swap_in(tmp, out_dir)
-    except BaseException:
+            manifest_yaml = yaml.safe_dump(subject.model_dump(mode="json", exclude_defaults=False), sort_keys=False)
+            atomic_write_text(tmp / "manifest" / f"{subject.id}.yaml", manifest_yaml)
+            atomic_write_text(tmp / "README.md", dataset_card(subject, arts, tmp))
+            files = sorted(p for p in tmp.rglob("*") if p.is_file() and p != tmp / MARKER)
+            entries = {p.relative_to(tmp).as_posix(): {"size": p.stat().st_size, "sha256": _sha(p)} for p in files}
+            atomic_write_text(tmp / MARKER, json.dumps({**identity, "files": entries}, sort_keys=True, indent=1) + "\n")
+            shas = {r: e["sha256"] for r, e in entries.items()}
+            atomic_write_text(tmp / CHECKSUMS, _checksums(tmp, sorted(entries), shas))
+            for d in {p.parent for p in files} | {tmp}:
+                fsync_dir(d)
+            left = _swap_in(tmp, out_dir, force)
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, KeyboardInterrupt):
+            was = "as it was" if out_dir.exists() else "not created"
+            kept = f"{out_dir} {was} (the temp folder was removed)"
+            interrupt_note(e, what=f"export of {subject.id} to {out_dir}", kept=kept)
         raise
     size = sum(p.stat().st_size for p in out_dir.rglob("*") if p.is_file())
-    return ExportResult(out_dir, len(files) + 1, size, time.perf_counter() - t0)
+    return ExportResult(out_dir, len(files) + 2, size, time.perf_counter() - t0, left)
 
 
 def _copy_all(copies: list[tuple[Path, Path, dict[str, Any]]], console: Any) -> None:
@@ -341,16 +448,20 @@ def _copy_all(copies: list[tuple[Path, Path, dict[str, Any]]], console: Any) -> 
             pr.advance(task, int(e["size"]))
 
 
-def _swap_in(tmp: Path, out_dir: Path) -> None:
-    """Rename the finished folder into place (an existing export, checked by `_prepare_target`, is replaced)."""
+def _swap_in(tmp: Path, out_dir: Path, force: bool) -> Path | None:
+    """Rename the finished folder into place. An earlier export there (checked again now, just before) is renamed
+    aside and only the files it wrote are deleted; returns that folder when something else appeared in it meanwhile
+    (kept there), else None."""
+    _prepare_target(out_dir, force)
     if out_dir.exists():
-        trash = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        trash = out_dir.parent / tmp_name(f".{out_dir.name}.old")
         os.rename(out_dir, trash)
         os.rename(tmp, out_dir)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.rename(tmp, out_dir)
+        fsync_dir(out_dir.parent)
+        return None if _remove_export_folder(trash, whole=False) else trash
+    os.rename(tmp, out_dir)
     fsync_dir(out_dir.parent)
+    return None
 
 
 def export_command(
@@ -367,8 +478,12 @@ def export_command(
     from pipeline.subject import find_subject
 
     subject = find_subject(subject_ref)
-    _prepare_target(Path(out_dir).expanduser().absolute(), force)  # fail before any preprocessing
+    target = Path(out_dir).expanduser().absolute()
+    clean_leftovers(target)
+    _prepare_target(target, force)  # fail before any preprocessing
     run_dag(subject_ref, ["shards"])
     res = export_subject(cache, subject, out_dir, force=force, console=progress)
     console.print(f"exported {subject.id}: {res.files} files, {_size(res.bytes)} in {res.seconds:.2f} s -> {res.path}")
+    if res.kept is not None:
+        console.print(f"note: files appeared in the old export while it was replaced; they are kept in {res.kept}")
     return res

@@ -18,7 +18,7 @@ from model.net.config import SMPLX_N_VERTICES, ModelConfig, parameter_counts
 from model.train.checkpoints import CHECKPOINT, load_checkpoint
 from model.train.config import ABLATIONS, PRESET_NAMES, TrainConfig, load_config_file, resolve_device
 from model.train.loop import TrainResult
-from pipeline.errors import FreeclothError
+from pipeline.errors import ArtifactError, FreeclothError, interrupt_note
 
 SMPLX_N_POINTS = 47911  # SMPL-X body points of the 256² UV map (REFERENCE §1)
 ANNY_N_VERTICES = 13348  # anny "anny-noeyes-notongue" (pipeline.body.anny)
@@ -260,7 +260,10 @@ def _train(
     ckpt_path = run_dir / CHECKPOINT
     if resume:
         if not ckpt_path.is_file():
-            raise FreeclothError(f"{run_dir}: nothing to resume (no {CHECKPOINT}); train without --resume first")
+            raise FreeclothError(
+                f"{run_dir}: nothing to resume (no {CHECKPOINT}: the run never reached a checkpoint); train without "
+                "--resume"
+            )
         if config is None:  # continue with the stored config; flags may change epochs/device
             stored = TrainConfig.model_validate(load_checkpoint(ckpt_path)["config"])
             cfg = make_config(preset, None, epochs, device, ablation, seed, base=stored, amp=amp)
@@ -272,8 +275,112 @@ def _train(
         report = parameter_report(cfg, model, model.n_body_points)
         print_parameter_report(report, model, console)
         return report
+    from model.train import distributed
+
+    main = distributed.current().main
+    created, marked = claim_run_dir(run_dir, subject_id, cfg.run_name) if main else (False, False)
     if not resume and ckpt_path.is_file():
         raise FreeclothError(
             f"{run_dir}: holds a trained run ({CHECKPOINT}); pass --resume, or --run-dir for a new one"
         )
-    return train(cfg, shards_dir, run_dir, resume=resume, console=console, subject=subject_id)
+    try:
+        return train(cfg, shards_dir, run_dir, resume=resume, console=console, subject=subject_id)
+    except ArtifactError as e:
+        if marked:
+            drop_if_unused(run_dir, created)
+        if str(shards_dir) not in str(e):
+            raise
+        fix = f"rebuild the shards: freecloth preprocess subject {subject_id} --force shards"
+        raise ArtifactError(f"{error_text(e)}; {fix}") from None
+    except BaseException as e:
+        if marked:
+            drop_if_unused(run_dir, created)
+        if isinstance(e, KeyboardInterrupt):
+            again = f"freecloth train {subject_id} --preset {preset} --run-dir {run_dir}"
+            if ckpt_path.is_file():
+                interrupt_note(e, next=f"`{again} --resume` continues exactly")
+            else:
+                interrupt_note(e, what=f"training setup in {run_dir}", kept="no checkpoint yet", next=f"`{again}`")
+        raise
+
+
+def error_text(e: BaseException) -> str:
+    """An error's own message, also when torch re-raised it from a DataLoader worker with the worker's traceback."""
+    text = str(e)
+    if "\nOriginal Traceback" in text:
+        text = text.rstrip().splitlines()[-1].split(": ", 1)[-1]
+    return text
+
+
+# What a run writes in its directory (model.train.loop); anything else there is the user's (or eval's) and stays.
+RUN_FILES = ("config.json", "metrics.jsonl", CHECKPOINT)
+RUN_MARKER = ".freecloth-run.json"
+
+
+def _looks_ours(path: Path) -> bool:
+    """Whether a run file without a marker (a run from before markers) holds what `train` writes there."""
+    import json
+
+    try:
+        if path.name == "config.json":
+            data = json.loads(path.read_text())
+            return isinstance(data, dict) and {"config", "model_config", "shards"} <= set(data)
+        if path.name == "metrics.jsonl":
+            rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+            return all(isinstance(r, dict) and r.get("kind") in ("step", "epoch") for r in rows)
+        load_checkpoint(path)
+        return True
+    except (ValueError, OSError, UnicodeDecodeError, FreeclothError):
+        return False
+
+
+def claim_run_dir(run_dir: Path, subject: str, run_name: str) -> tuple[bool, bool]:
+    """Make `run_dir` a run directory this command may write: a new one or one whose run files (`RUN_FILES`)
+    freecloth wrote — listed in its marker, or, in a run from before markers, of the shape `train` writes. A run file
+    that is the user's is refused (one line naming it) and nothing is written. Writes the marker; returns (the folder
+    was created, the marker was written now)."""
+    import json
+
+    from pipeline.engine.io import atomic_write_text
+    from pipeline.engine.owned import names_line
+
+    if (run_dir.exists() or run_dir.is_symlink()) and not run_dir.is_dir():
+        raise FreeclothError(f"{run_dir}: exists and is not a folder; choose another --run-dir")
+    created = not run_dir.exists()
+    marker = run_dir / RUN_MARKER
+    listed: set[str] = set()
+    if marker.is_file():
+        try:
+            data = json.loads(marker.read_text())
+            listed = set(data["files"]) if data.get("freecloth") == "run" else set()
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+            listed = set()
+    present = [f for f in RUN_FILES if (run_dir / f).exists() or (run_dir / f).is_symlink()]
+    theirs = [
+        f for f in present
+        if (run_dir / f).is_symlink() or not (run_dir / f).is_file()
+        or (f not in listed and not _looks_ours(run_dir / f))
+    ]  # fmt: skip
+    if theirs:
+        raise FreeclothError(
+            f"{run_dir}: {names_line(theirs)} not written by freecloth; a run never replaces them (choose another "
+            "--run-dir)"
+        )
+    if listed >= set(RUN_FILES):
+        return created, False
+    identity = {"freecloth": "run", "format": 1, "subject": subject, "run": run_name, "files": list(RUN_FILES)}
+    atomic_write_text(marker, json.dumps(identity, indent=1) + "\n")
+    return created, True
+
+
+def drop_if_unused(run_dir: Path, created: bool) -> None:
+    """Undo `claim_run_dir` after a run that failed before writing any run file: its marker, and the folder when
+    this command created it (and it is empty now)."""
+    import contextlib
+
+    if any((run_dir / f).exists() for f in RUN_FILES):
+        return
+    (run_dir / RUN_MARKER).unlink(missing_ok=True)
+    if created:
+        with contextlib.suppress(OSError):  # not empty: something not ours appeared, kept
+            run_dir.rmdir()

@@ -24,7 +24,8 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.errors import FreeclothError, ManifestError
+from pipeline.engine.io import DuplicateKeyError, load_yaml
+from pipeline.errors import FreeclothError, ManifestError, validation_msg
 
 
 class Strict(BaseModel):
@@ -187,7 +188,7 @@ class Subject(Strict):
             except ValidationError as e:
                 err = e.errors()[0]
                 loc = ".".join(str(x) for x in err["loc"])
-                msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+                msg = validation_msg(err)
                 raise ValueError(f"{name}.{loc}: {msg}") from None
         return out
 
@@ -223,7 +224,7 @@ class Subject(Strict):
             return GarmentSpec.model_validate(base)
         except ValidationError as e:
             err = e.errors()[0]
-            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            msg = validation_msg(err)
             raise ValueError(f"garment.{'.'.join(str(x) for x in err['loc'])}: {msg}") from None
 
     def splits(self) -> dict[str, int]:
@@ -243,9 +244,7 @@ def _format_error(path: Path, err: ValidationError) -> str:
     if e["type"] == "value_error" and not e["loc"]:  # our model validators say "<field>: <problem>" themselves
         return _one_line(f"{path}: {e['msg'].removeprefix('Value error, ')}")
     loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-    msg = e["msg"]
-    if e["type"] == "extra_forbidden":
-        msg = "unknown key"
+    msg = validation_msg(e)
     extra = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
     return _one_line(f"{path}: {loc}: {msg}{extra}")
 
@@ -255,7 +254,7 @@ def load_subject(path: Path) -> Subject:
     ManifestError('<file>: <field>: <problem>')."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = load_yaml(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ManifestError(f"{path}: file not found") from None
     except IsADirectoryError:
@@ -264,6 +263,8 @@ def load_subject(path: Path) -> Subject:
         raise ManifestError(f"{path}: byte {e.start}: not UTF-8 text") from None
     except OSError as e:
         raise ManifestError(f"{path}: unreadable ({e.strerror})") from None
+    except DuplicateKeyError as e:
+        raise ManifestError(f"{path}: {e}") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "?"

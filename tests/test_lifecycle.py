@@ -465,7 +465,10 @@ def test_export_refuses_a_busy_folder_and_a_tampered_artifact(demo_pipeline, exp
     (busy / "notes.txt").write_text("mine")
     r = _cli(["export", "test-skirt", str(busy)], demo_pipeline["cache"].root, demo_pipeline["manifest"].parent)
     assert r.returncode == 1 and "Traceback" not in r.stderr
-    assert r.stderr.strip() == f"error: {busy}: exists and is not empty (pass --force to replace it)"
+    assert r.stderr.strip() == (
+        f"error: {busy}: not a freecloth export (no .freecloth-export.json); it holds notes.txt: freecloth replaces "
+        "only its own export (choose another DIR)"
+    )
     with pytest.raises(FreeclothError, match="not a freecloth export"):
         export_subject(demo_pipeline["cache"], demo_pipeline["subject"], busy, force=True)
     assert (busy / "notes.txt").read_text() == "mine"

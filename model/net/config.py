@@ -14,6 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -282,37 +285,64 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Rebuild from `to_dict()` output (e.g. a checkpoint); unknown keys raise `FreeclothError`."""
+        """Rebuild from `to_dict()` output (e.g. a checkpoint, or a --config file's `model:` overrides merged into
+        one): every value is checked against its field's type (widths and counts positive integers, floats finite and
+        non-negative); an unknown key or a bad value raises `FreeclothError` naming the field."""
+        return cls(**_fields_of(cls, data, "")).validate()
 
-        def build(kind: type, values: dict[str, Any], where: str) -> Any:
-            names = {f.name for f in dataclasses.fields(kind)}
-            unknown = sorted(set(values) - names)
-            if unknown:
-                raise FreeclothError(f"model config: {where}: unknown key(s) {unknown}")
-            kwargs: dict[str, Any] = {}
-            for key, value in values.items():
-                if key == "sa":
-                    kwargs[key] = tuple(build(SALayerSpec, dict(v), f"{where}.sa") for v in value)
-                elif isinstance(value, list | tuple):
-                    kwargs[key] = tuple(tuple(v) if isinstance(v, list | tuple) else v for v in value)
-                else:
-                    kwargs[key] = value
-            if kind is SALayerSpec and "mlp" in kwargs:
-                kwargs["mlp"] = tuple(kwargs["mlp"])
-            return kind(**kwargs)
 
-        subs = {
-            "local_encoder": LocalEncoderConfig,
-            "decoder": DecoderConfig,
-            "part_encoder": PartEncoderConfig,
-            "generator": GeneratorConfig,
-        }
-        top = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - top)
-        if unknown:
-            raise FreeclothError(f"model config: unknown key(s) {unknown}")
-        kwargs = {k: (build(subs[k], dict(v), k) if k in subs else v) for k, v in data.items()}
-        return cls(**kwargs).validate()
+def _fields_of(kind: type, data: Any, where: str) -> dict[str, Any]:
+    """`data` checked against the fields of the dataclass `kind` (`where`: the dotted path for errors)."""
+    if not isinstance(data, Mapping):
+        raise FreeclothError(f"model config: {where or '(top level)'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(kind)
+    unknown = sorted(str(k) for k in set(data) - set(hints))
+    if unknown:
+        raise FreeclothError(f"model config: {where + ': ' if where else ''}unknown key(s) {unknown}")
+    return {k: _value(v, hints[k], f"{where}.{k}" if where else str(k)) for k, v in data.items()}
+
+
+def _value(v: Any, hint: Any, where: str) -> Any:
+    """One value of type `hint` (int, float, str, bool, a config dataclass, or tuples of those)."""
+
+    def bad(what: str) -> FreeclothError:
+        got = repr(v) if isinstance(v, int | float | str | bool) and len(repr(v)) <= 40 else type(v).__name__
+        return FreeclothError(f"model config: {where}: {what}, got {got}")
+
+    if dataclasses.is_dataclass(hint):
+        return hint(**_fields_of(hint, v, where))
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(v, list | tuple) or not v:
+            raise bad("expected a non-empty list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_value(x, args[0], f"{where}[{i}]") for i, x in enumerate(v))
+        if len(v) != len(args):
+            raise bad(f"expected {len(args)} values")
+        return tuple(_value(x, a, f"{where}[{i}]") for i, (x, a) in enumerate(zip(v, args, strict=True)))
+    if hint is bool:
+        if not isinstance(v, bool):
+            raise bad("expected true or false")
+        return v
+    if hint is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise bad("expected an integer")
+        if v < 1:
+            raise bad("must be a positive integer")
+        return v
+    if hint is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise bad("expected a number")
+        if math.isnan(v):
+            raise FreeclothError(f"model config: {where}: not a number (NaN)")
+        if not math.isfinite(v) or v < 0:
+            raise bad("must be finite and >= 0")
+        return float(v)
+    if hint is str:
+        if not isinstance(v, str):
+            raise bad("expected a string")
+        return v
+    return v
 
 
 PRESETS = {

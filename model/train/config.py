@@ -28,7 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model.net.config import ModelConfig, model_config
 from model.train.losses import LossWeights
-from pipeline.errors import FreeclothError
+from pipeline.engine.io import DuplicateKeyError, load_yaml
+from pipeline.errors import FreeclothError, validation_msg
 
 __all__ = [
     "ABLATIONS",
@@ -47,12 +48,13 @@ PRESET_NAMES = ("official", "paper", "ours", "tiny")
 LONG_DRESS_POINTS = 32768
 DEFAULT_GENERATED_POINTS = 16384
 LONG_DRESSES = frozenset({"longdress", "long-dress", "long_dress"})
+SEED_MAX = 2**32 - 1  # the seeds every RNG of a run takes (numpy's legacy seed, torch, python)
 # Fields a resumed run may change: they do not alter the computation.
 RESUME_MUTABLE = frozenset({"epochs", "num_workers", "device", "checkpoint_every", "log_every", "data_cache_mb"})
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class LossConfig(_Strict):
@@ -121,7 +123,7 @@ class TrainConfig(_Strict):
     grad_clip: float | None = Field(0.1, gt=0)
     flip_prob: float = Field(0.5, ge=0, le=1)
     loss: LossConfig = Field(default_factory=LossConfig)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SEED_MAX)  # numpy's generators take no negative seed; torch none past 2**64
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = False  # mixed precision for the networks, CUDA only (geometry and losses stay float32)
     amp_dtype: Literal["float16", "bfloat16"] = "float16"
@@ -171,7 +173,7 @@ class TrainConfig(_Strict):
         except ValidationError as e:
             err = e.errors()[0]
             loc = ".".join(str(p) for p in err["loc"])
-            raise FreeclothError(f"{source}: {loc}: {err['msg']}") from None
+            raise FreeclothError(f"{source}: {loc}: {validation_msg(dict(err))}") from None
         try:
             cfg.get_model_config()
         except FreeclothError as e:
@@ -224,11 +226,11 @@ def load_config_file(path: Path | str) -> dict[str, Any]:
         raise FreeclothError(f"{p}: config file not found") from None
     try:
         if p.suffix.lower() == ".json":
-            data = json.loads(text)
+            data = json.loads(text, object_pairs_hook=_unique_keys)
         else:
-            import yaml
-
-            data = yaml.safe_load(text)
+            data = load_yaml(text)
+    except DuplicateKeyError as e:
+        raise FreeclothError(f"{p}: {e}") from None
     except Exception as e:  # yaml/json syntax errors
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise FreeclothError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({msg})") from None
@@ -237,6 +239,14 @@ def load_config_file(path: Path | str) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise FreeclothError(f"{p}: expected a mapping of config fields, got {type(data).__name__}")
     return data
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    keys = [k for k, _ in pairs]
+    dup = next((k for i, k in enumerate(keys) if k in keys[:i]), None)
+    if dup is not None:
+        raise DuplicateKeyError(f"duplicate key '{dup[:40]}'")
+    return dict(pairs)
 
 
 def resolve_device(name: str) -> torch.device:

@@ -58,7 +58,7 @@ from model.train.data import (
 from model.train.losses import WEIGHTED_TERMS, LossWeights, compute_losses
 from model.train.schedule import EpochBatchSampler, epoch_batches, epoch_order, step_flips
 from pipeline.engine.io import write_json
-from pipeline.errors import FreeclothError
+from pipeline.errors import FreeclothError, interrupt, interrupt_note
 
 METRICS = "metrics.jsonl"
 RUN_CONFIG = "config.json"
@@ -150,6 +150,41 @@ class _Run:
         return len(epoch_batches(np.arange(self.n_frames), self.cfg.batch_size, self.min_batch))
 
 
+class _Deferred:
+    """Ctrl-C / SIGTERM during training, held until the step ends (a step cut in half leaves the weights between two
+    optimiser states): the loop then checkpoints and raises it. A second signal raises at once. Main thread only
+    (signal handlers cannot be set elsewhere: there the signal is not deferred)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _Deferred:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._hold)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+
+    def _hold(self, signum: int, frame: Any) -> None:
+        if self.signum is not None:  # the second one: now
+            raise self.exception(signum)
+        self.signum = signum
+
+    @staticmethod
+    def exception(signum: int) -> KeyboardInterrupt:
+        return interrupt(signum)
+
+
 @dataclass
 class _Position:
     """Where the loop stands: epoch, batch within it, global step, the step of the last checkpoint, and the resumed
@@ -166,7 +201,10 @@ def _resume_checkpoint(cfg: TrainConfig, run_dir: Path, key: str) -> dict[str, A
     """The run's checkpoint, refused (`FreeclothError`) when missing, on another cut map or with a changed config."""
     ckpt_path = run_dir / CHECKPOINT
     if not ckpt_path.is_file():
-        raise FreeclothError(f"{run_dir}: nothing to resume (no {CHECKPOINT}); train without --resume first")
+        raise FreeclothError(
+            f"{run_dir}: nothing to resume (no {CHECKPOINT}: the run never reached a checkpoint); train without "
+            "--resume"
+        )
     ckpt = load_checkpoint(ckpt_path)
     if ckpt["cutmap_key"] != key:
         raise FreeclothError(
@@ -430,9 +468,10 @@ def _run_epoch(
     progress: Any,
     task: Any,
     stop_after: int | None,
+    deferred: _Deferred | None = None,
 ) -> bool:
     """Run the rest of epoch `pos.epoch` from `pos.batch_pos`, logging and checkpointing as configured; advance `pos`.
-    Returns True when training stops here (`stop_after` reached)."""
+    Returns True when training stops here (`stop_after` reached). A signal `deferred` holds: checkpoint, raise."""
     cfg = run.cfg
     order = epoch_order(run.n_frames, cfg.seed, pos.epoch)
     resumed_here = pos.resumed is not None and int(pos.resumed["epoch"]) == pos.epoch
@@ -456,6 +495,8 @@ def _run_epoch(
         progress.update(task, advance=1, epoch=pos.epoch, loss=f"{s.loss:.3e}", terms=_format_terms(s.terms))
         if cfg.checkpoint_every and pos.step % cfg.checkpoint_every == 0:
             _save(run, pos, pos.epoch, pos.batch_pos, order)
+        if deferred is not None and deferred.signum is not None:
+            _interrupted(run, pos, deferred.signum, order)
         if stop_after is not None and pos.step >= stop_after:
             break
     stopped = stop_after is not None and pos.step >= stop_after
@@ -490,25 +531,42 @@ def train(
     """
     t_start = time.perf_counter()
     run, ckpt = _setup(cfg, Path(shards_dir), Path(run_dir), resume, subject)
-    pos = _restore(run, ckpt)
-    loader, sampler = data_loader(run)
-    result = TrainResult(run.run_dir, run.ckpt_path, run.metrics_path, pos.step, pos.epoch)
-    total_steps = cfg.epochs * run.steps_per_epoch
-    progress = _progress(console)
-    with progress:
-        task = progress.add_task(
-            "train", total=total_steps, completed=min(pos.step, total_steps), epoch=pos.epoch, loss="-", terms=""
-        )
-        while pos.epoch < cfg.epochs:
-            if _run_epoch(run, loader, sampler, pos, result, progress, task, stop_after):
-                break
-        if pos.step != pos.last_saved or not run.ckpt_path.is_file():
-            _save(run, pos, pos.epoch, pos.batch_pos, epoch_order(run.n_frames, cfg.seed, pos.epoch))
+    with _Deferred() as deferred:  # from the first file written on: an interrupt checkpoints (resume continues)
+        pos = _restore(run, ckpt)
+        loader, sampler = data_loader(run)
+        result = TrainResult(run.run_dir, run.ckpt_path, run.metrics_path, pos.step, pos.epoch)
+        total_steps = cfg.epochs * run.steps_per_epoch
+        progress = _progress(console)
+        with progress:
+            task = progress.add_task(
+                "train", total=total_steps, completed=min(pos.step, total_steps), epoch=pos.epoch, loss="-", terms=""
+            )
+            while pos.epoch < cfg.epochs:
+                if deferred.signum is not None:
+                    _interrupted(run, pos, deferred.signum, epoch_order(run.n_frames, cfg.seed, pos.epoch))
+                if _run_epoch(run, loader, sampler, pos, result, progress, task, stop_after, deferred):
+                    break
+            if pos.step != pos.last_saved or not run.ckpt_path.is_file():
+                _save(run, pos, pos.epoch, pos.batch_pos, epoch_order(run.n_frames, cfg.seed, pos.epoch))
     result.step, result.epoch, result.epochs = pos.step, pos.epoch, cfg.epochs
     result.seconds = time.perf_counter() - t_start
     if console is not None:
         console.print(result.summary())
     return result
+
+
+def _interrupted(run: _Run, pos: _Position, signum: int, order: np.ndarray) -> None:
+    """Checkpoint where the loop stands (a step boundary) and raise the held signal, saying what was kept."""
+    if pos.step != pos.last_saved or not run.ckpt_path.is_file():
+        _save(run, pos, pos.epoch, pos.batch_pos, order)
+    exc = _Deferred.exception(signum)
+    interrupt_note(
+        exc,
+        what=f"training in {run.run_dir} at step {pos.step} (epoch {pos.epoch}/{run.cfg.epochs})",
+        kept=f"{run.ckpt_path} at step {pos.step}, {run.metrics_path.name} up to it",
+        # `next`: the command that called train fills in the exact one
+    )
+    raise exc
 
 
 def finite_or_none(x: float) -> float | None:

@@ -15,6 +15,7 @@ run on every artifact it uses, keeps ``freecloth gc`` (``pipeline.engine.lifecyc
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import functools
 import importlib
@@ -35,7 +36,7 @@ from pipeline.engine.io import fsync_dir, read_json, sha256_file, write_json
 from pipeline.engine.manifest import MANIFEST, key_of, read_manifest, seal
 from pipeline.engine.manifest import verify as verify  # re-exported: `from pipeline.engine.cache import verify`
 from pipeline.engine.tmpnames import FOREIGN_TMP_STALE_S, HOST, alive, parse_tmp_name, tmp_name
-from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.errors import ArtifactError, FreeclothError, interrupt_note
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -95,13 +96,30 @@ class Artifact:
         return read_manifest(self.path / MANIFEST)
 
 
+READ_ONLY_ERRNOS = frozenset({errno.EROFS, errno.EACCES, errno.EPERM})
+
+
 class Cache:
     """On-disk cache: ``artifacts/<stage>/<key>/``, ``refs/<subject>/<stage>`` (latest key), ``locks/``, ``tmp/``."""
 
     def __init__(self, root: Path | str):
         self.root = Path(root).expanduser()
+        self.read_only = False  # a shared, published cache: read-only work needs no write (see `reading`)
         for sub in ("artifacts", "refs", "locks", "tmp"):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
+            p = self.root / sub
+            try:
+                p.mkdir(parents=True, exist_ok=True)
+            except (FileExistsError, NotADirectoryError):
+                bad = next((q for q in (self.root, *self.root.parents) if q.exists() and not q.is_dir()), p)
+                raise FreeclothError(
+                    f"{bad}: not a folder, so it cannot hold the cache (--cache-dir, FREECLOTH_CACHE)"
+                ) from None
+            except OSError as e:
+                if e.errno not in READ_ONLY_ERRNOS:
+                    raise
+                self.read_only = True
+        if not self.read_only and not os.access(self.root / "locks", os.W_OK):
+            self.read_only = True
 
     def path(self, stage: str, key: str) -> Path:
         return self.root / "artifacts" / stage / key
@@ -111,9 +129,20 @@ class Cache:
         return Artifact(stage, key, p) if (p / MANIFEST).is_file() else None
 
     @contextlib.contextmanager
-    def lock(self, key: str) -> Iterator[None]:
-        """Exclusive per-key lock; released by the kernel if the process dies."""
-        with open(self.root / "locks" / f"{key}.lock", "a+") as f:
+    def lock(self, key: str, what: str = "") -> Iterator[None]:
+        """Exclusive per-key lock; released by the kernel if the process dies. In a read-only cache: a
+        `FreeclothError` saying what cannot be built (`what`, e.g. 'stage render of demo-skirt')."""
+        path = self.root / "locks" / f"{key}.lock"
+        try:
+            f = open(path, "a+")  # noqa: SIM115 (closed below; the error of opening it is the message)
+        except OSError as e:
+            if e.errno not in READ_ONLY_ERRNOS:
+                raise
+            raise FreeclothError(
+                f"{self.root}: the cache is read-only ({os.strerror(e.errno or 0)}), so {what or key[:12]} cannot be "
+                "built in it; use a writable --cache-dir (or build it where the cache is writable)"
+            ) from None
+        with f:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX)
             try:
                 yield
@@ -123,8 +152,21 @@ class Cache:
     @contextlib.contextmanager
     def reading(self, key: str) -> Iterator[None]:
         """Shared 'in use' lock of an artifact (``locks/<key>.use``): `gc` never removes an artifact while any process
-        holds it. Separate from `lock`, so builders never wait for readers."""
-        with open(self.root / "locks" / f"{key}.use", "a+") as f:
+        holds it. Separate from `lock`, so builders never wait for readers. In a read-only cache the lock file is
+        opened read-only (flock needs no write access), and where it does not exist no lock is taken: nobody can
+        create it to claim the artifact, and a gc with write access would create it first."""
+        path = self.root / "locks" / f"{key}.use"
+        try:
+            f = open(path, "a+")  # noqa: SIM115
+        except OSError as e:
+            if e.errno not in READ_ONLY_ERRNOS:
+                raise
+            try:
+                f = open(path)  # noqa: SIM115
+            except FileNotFoundError:
+                yield
+                return
+        with f:
             fcntl.flock(f.fileno(), fcntl.LOCK_SH)
             try:
                 yield
@@ -203,13 +245,59 @@ class Cache:
         """Remove the `stale_tmp` directories. Returns how many."""
         stale = self.stale_tmp()
         for p in stale:
-            shutil.rmtree(p, ignore_errors=True)
+            remove_tmp(p)
         return len(stale)
+
+    @contextlib.contextmanager
+    def outside_tmp(self, path: Path, marker: str) -> Iterator[None]:
+        """Record `path`, a temp folder this process writes outside the cache (an export's) holding the file
+        `marker`, in ``tmp/``: should the process die, gc (or the next run) removes it with the record. A cache that
+        is read-only keeps no record (the next export of the same folder still removes it)."""
+        try:
+            rec = self.new_tmp("outside")
+            write_json(rec / OUTSIDE, {"path": str(path), "marker": marker})
+        except OSError:
+            rec = None
+        try:
+            yield
+        finally:
+            if rec is not None:
+                shutil.rmtree(rec, ignore_errors=True)
 
     def new_tmp(self, stage: str) -> Path:
         p = self.root / "tmp" / tmp_name(stage)
         p.mkdir(parents=True)
         return p
+
+
+OUTSIDE = "outside.json"  # Cache.outside_tmp's record
+
+
+def outside_target(p: Path) -> Path | None:
+    """The folder outside the cache that the temp entry `p` records (`Cache.outside_tmp`) when it is still there and
+    provably that writer's: named after the same host and pid, holding its marker file."""
+    rec = p / OUTSIDE
+    if not rec.is_file():
+        return None
+    try:
+        data = read_json(rec)
+        target, marker = Path(str(data["path"])), str(data["marker"])
+    except (FreeclothError, KeyError, TypeError):
+        return None
+    same = parse_tmp_name(target.name) == parse_tmp_name(p.name)
+    ok = same and target.is_dir() and not target.is_symlink() and (target / marker).is_file()
+    return target if ok else None
+
+
+def remove_tmp(p: Path) -> None:
+    """Remove a stale entry of ``tmp/`` (and the outside temp folder it records)."""
+    if p.is_dir() and not p.is_symlink():
+        target = outside_target(p)
+        if target is not None:
+            shutil.rmtree(target, ignore_errors=True)
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        p.unlink(missing_ok=True)
 
 
 def _ref_key(p: Path) -> str:
@@ -372,14 +460,25 @@ class Pipeline:
             for ps in self.plan(subject, targets):
                 inputs = {i: results[i].artifact for i in ps.stage.inputs}
                 redo = ps.stage.name in forced
-                while True:
-                    res = _run_one(ps, subject, cache, inputs, redo, reporter, executor)
-                    in_use.enter_context(cache.reading(ps.key))
-                    if cache.get(ps.stage.name, ps.key) is not None:
-                        break
-                    redo = False  # removed by gc between its build and our claim: build it again
+                try:
+                    while True:
+                        res = _run_one(ps, subject, cache, inputs, redo, reporter, executor)
+                        in_use.enter_context(cache.reading(ps.key))
+                        if cache.get(ps.stage.name, ps.key) is not None:
+                            break
+                        redo = False  # removed by gc between its build and our claim: build it again
+                except KeyboardInterrupt as e:
+                    done = ", ".join(results) or "none"
+                    interrupt_note(
+                        e,
+                        what=f"stage {ps.stage.name} of {getattr(subject, 'id', '?')}",
+                        kept=f"the stages done are cached ({done}); the unfinished {ps.stage.name} left nothing",
+                        next="run the same command again (cached stages are not redone)",
+                    )
+                    raise
                 results[ps.stage.name] = res
-                cache.set_ref(subject.id, ps.stage.name, ps.key)
+                if not cache.read_only:  # refs are hints for inspect/status; a read-only cache keeps its own
+                    cache.set_ref(subject.id, ps.stage.name, ps.key)
         return results
 
 
@@ -399,7 +498,7 @@ def _run_one(
         reporter.stage_start(name, key, cached=True)
         reporter.stage_done(name, key, "cached", 0.0)
         return StageResult(name, key, "cached", 0.0, art)
-    with cache.lock(key):
+    with cache.lock(key, f"stage {name} of {getattr(subject, 'id', '?')}"):
         art = cache.get(name, key)
         if art is not None and not force:  # another process built it while we waited
             _check_cached(art)
@@ -434,11 +533,51 @@ def _run_one(
 
 
 def _check_cached(art: Artifact) -> None:
-    """A cached artifact is used only when its manifest is readable and complete (never a KeyError later)."""
+    """A cached artifact is used only when its manifest is readable and complete (never a KeyError later) and its
+    files pass `structure_problem` (sizes, footers: cheap, on every cached hit; `inspect --verify` re-hashes)."""
     try:
-        art.manifest  # noqa: B018 (reading it checks it)
+        man = art.manifest
     except ArtifactError as e:
         raise ArtifactError(f"{e}; rebuild it with --force {art.stage}") from None
+    for rel, entry in man["files"].items():
+        problem = structure_problem(art.path / rel, int(entry["size"]))
+        if problem is not None:
+            subject = man.get("subject") or "SUBJECT"
+            raise ArtifactError(
+                f"{art.path / rel}: damaged ({problem}); rebuild it: freecloth preprocess subject {subject} --force "
+                f"{art.stage}"
+            )
+
+
+# The last bytes a whole file of each kind ends with (Parquet: footer length + magic, PNG: the IEND chunk).
+_TAILS = {".parquet": b"PAR1", ".png": b"IEND\xaeB`\x82"}
+
+
+def structure_problem(path: Path, size: int) -> str | None:
+    """Why `path` is not the whole file the manifest recorded, from its size and, for Parquet / npz / PNG, its
+    head and footer (a few bytes read, no hash), or None."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return "missing"
+    if st.st_size != size:
+        return f"{st.st_size} bytes, built with {size}"
+    suffix = path.suffix.lower()
+    if suffix not in (*_TAILS, ".npz") or size == 0:
+        return None
+    with open(path, "rb") as f:
+        head = f.read(8)
+        f.seek(max(0, size - 65558))  # a zip's end record sits in its last 64 KiB + 22 bytes
+        tail = f.read()
+    if suffix == ".parquet":
+        footer = int.from_bytes(tail[-8:-4], "little") if len(tail) >= 8 else -1
+        if head[:4] != b"PAR1" or not tail.endswith(b"PAR1") or not 0 < footer <= size - 12:
+            return "no Parquet footer"
+    elif suffix == ".npz" and (head[:2] != b"PK" or b"PK\x05\x06" not in tail):
+        return "no zip end record"
+    elif suffix == ".png" and not tail.endswith(_TAILS[".png"]):
+        return "no PNG end chunk"
+    return None
 
 
 def _check_outputs(stage: Stage, out: Path) -> None:

@@ -22,7 +22,7 @@ import contextlib
 import shutil
 import socket
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
@@ -121,32 +121,49 @@ class LocalExecutor:
                 tick()
             return out
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-        from concurrent.futures.process import BrokenProcessPool
+        from concurrent.futures import ProcessPoolExecutor
 
         # fork keeps start-up cheap (no re-import of torch/anny per worker, initargs are inherited, not pickled)
         ctx = mp.get_context("fork")
         results: list[Any] = [None] * len(items)
-        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=initializer, initargs=initargs) as ex:
+        init = (_worker_init, (initializer, initargs))
+        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=init[0], initargs=init[1]) as ex:
             futs = {ex.submit(fn, it): (i, 1) for i, it in enumerate(items)}
-            while futs:
-                f = next(as_completed(futs))
-                i, tries = futs.pop(f)
-                try:
-                    results[i] = f.result()
-                except FreeclothError:
-                    raise
-                except BrokenProcessPool as e:  # a worker died (killed, OOM): the pool is gone, no retry here
-                    raise _failed(where, _label(labels, i), f"worker process died ({one_line(e)})", tries) from e
-                except Exception as e:
-                    if tries > self.retries:
-                        for g in futs:
-                            g.cancel()
-                        raise _failed(where, _label(labels, i), one_line(e), tries) from e
-                    futs[ex.submit(fn, items[i])] = (i, tries + 1)
-                    continue
-                tick()
+            with _stop_on_interrupt(ex):
+                self._collect(ex, fn, items, futs, results, labels, where, tick)
         return results
+
+    def _collect(
+        self,
+        ex: Any,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        futs: dict[Any, tuple[int, int]],
+        results: list[Any],
+        labels: Sequence[str] | None,
+        where: str,
+        tick: Callable[[], None],
+    ) -> None:
+        from concurrent.futures import as_completed
+        from concurrent.futures.process import BrokenProcessPool
+
+        while futs:
+            f = next(as_completed(futs))
+            i, tries = futs.pop(f)
+            try:
+                results[i] = f.result()
+            except FreeclothError:
+                raise
+            except BrokenProcessPool as e:  # a worker died (killed, OOM): the pool is gone, no retry here
+                raise _failed(where, _label(labels, i), f"worker process died ({one_line(e)})", tries) from e
+            except Exception as e:
+                if tries > self.retries:
+                    for g in futs:
+                        g.cancel()
+                    raise _failed(where, _label(labels, i), one_line(e), tries) from e
+                futs[ex.submit(fn, items[i])] = (i, tries + 1)
+                continue
+            tick()
 
     def _serial_call(self, fn: Callable[[T], R], item: T, where: str, label: str) -> R:
         for tries in range(1, self.retries + 2):
@@ -161,6 +178,30 @@ class LocalExecutor:
 
 
 # ------------------------------------------------------------------------------------------------------------ ray
+def _worker_init(initializer: Callable[..., None] | None, initargs: tuple[Any, ...]) -> None:
+    """A pool worker leaves Ctrl-C to the parent (which stops the pool: no traceback per worker) and dies quietly on
+    SIGTERM."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+@contextlib.contextmanager
+def _stop_on_interrupt(ex: Any) -> Iterator[None]:
+    """On Ctrl-C / SIGTERM in the parent: cancel what has not started and end the workers now (their items are
+    per-frame work of an unfinished stage, whose temp folder is removed), instead of waiting for them."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        ex.shutdown(wait=False, cancel_futures=True)
+        for p in list(getattr(ex, "_processes", {}).values()):  # no public API ends a running worker
+            p.terminate()
+        raise
+
+
 class _UserError:
     """A FreeclothError raised in a task, returned as a value so Ray does not retry it."""
 

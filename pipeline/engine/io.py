@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from pipeline.errors import ArtifactError
 
@@ -185,3 +186,33 @@ def load_png(path: Path) -> np.ndarray:
     elif img.ndim == 3 and img.shape[2] == 4:
         img = img[..., [2, 1, 0, 3]]
     return np.ascontiguousarray(img)
+
+
+class DuplicateKeyError(yaml.YAMLError):
+    """A YAML mapping names the same key twice; the message is "line N: duplicate key 'k'"."""
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml's SafeLoader, refusing a key given twice in one mapping."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:  # type: ignore[override]
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # '<<': merged keys may be overridden, by design
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                dup = key in seen
+            except TypeError:  # an unhashable key: the default constructor reports it
+                break
+            if dup:
+                k = str(key) if len(str(key)) <= 40 else str(key)[:37] + "..."
+                raise DuplicateKeyError(f"line {key_node.start_mark.line + 1}: duplicate key '{k}'")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(text: str) -> Any:
+    """`yaml.safe_load`, except that a key given twice in one mapping is an error (`DuplicateKeyError`) instead of
+    the second silently replacing the first (a whole section, for a nested key)."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)

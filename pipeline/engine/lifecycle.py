@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline
+from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline, outside_target, remove_tmp
 from pipeline.engine.io import fsync_dir, read_json
 from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import FreeclothError
@@ -301,8 +301,15 @@ def plan_gc(
         remove.append(Victim(e, dir_size(e.path), reason))
     remove.sort(key=lambda v: (-order.get(v.entry.stage, len(order)), v.entry.subject or "", v.entry.key))
     kept_size = sum(dir_size(idx[k].path) for k in why if k in idx)
-    tmp = [(p, dir_size(p) if p.is_dir() else p.stat().st_size) for p in cache.stale_tmp()]
+    tmp = [(p, _tmp_size(p)) for p in cache.stale_tmp()]
     return GcPlan(remove, {k: v for k, v in why.items() if k in idx}, kept_size, tmp, warnings, plans)
+
+
+def _tmp_size(p: Path) -> int:
+    if not p.is_dir():
+        return p.stat().st_size
+    target = outside_target(p)
+    return dir_size(p) + (dir_size(target) if target is not None else 0)
 
 
 @dataclass
@@ -351,10 +358,7 @@ def run_gc(cache: Cache, plan: GcPlan) -> GcResult:
                 cache.drop_ref(subject, stage)
                 res.refs_fixed.append(f"{subject}/{stage} dropped")
     for p, size in plan.tmp:  # their processes are dead: nobody can be writing them
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
+        remove_tmp(p)
         res.tmp_removed += 1
         res.freed += size
     return res
