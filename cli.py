@@ -316,8 +316,9 @@ def export(
 def train(
     subject: Annotated[str, typer.Argument(help="Subject id or manifest path.")],
     preset: Annotated[
-        str, typer.Option(help="official | paper | ours | tiny (python -m model.train.presets)")
-    ] = "tiny",
+        str | None,
+        typer.Option(help="official | paper | ours | tiny (default: tiny; python -m model.train.presets)"),
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="YAML/JSON file overriding config fields.")] = None,
     epochs: Annotated[int | None, typer.Option(min=1, help="Override the number of epochs.")] = None,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
@@ -327,7 +328,9 @@ def train(
         Path | None, typer.Option(help="Run directory (default: <cache>/runs/<subject>-<preset>).")
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Build the model, print parameter counts, exit.")] = False,
-    seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="Random seed (0 … 2³² − 1).")] = 0,
+    seed: Annotated[
+        int | None, typer.Option(min=0, max=2**32 - 1, help="Random seed, 0 … 2³² − 1 (default 0).")
+    ] = None,
     amp: Annotated[
         bool | None, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (default: the preset's, off).")
     ] = None,
@@ -469,8 +472,8 @@ def error_line(exc: BaseException) -> str:
     return short_line(text)
 
 
-LONG_WORD = 80  # characters: longer runs without a space (an echoed id, a path of a fuzzer's) are cut
-MAX_LINE = 400
+LONG_WORD = 240  # characters: longer runs without a space (an echoed 10,000-character id) are cut; paths fit
+MAX_LINE = 800
 
 
 def short_line(text: str) -> str:
@@ -479,7 +482,7 @@ def short_line(text: str) -> str:
 
     def cut(m: re.Match[str]) -> str:
         w = m.group()
-        return f"{w[:40]}…({len(w)} chars)…{w[-20:]}"
+        return f"{w[:100]}…({len(w)} chars)…{w[-60:]}"
 
     line = re.sub(rf"\S{{{LONG_WORD + 1},}}", cut, " ".join(text.split()))
     return line if len(line) <= MAX_LINE else line[: MAX_LINE - 1] + "…"

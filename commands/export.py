@@ -10,9 +10,13 @@ Layout::
     cutmap/cutmap.npz, cutmap/cutmap.png            the clothing-cut map and its picture
     manifest/<id>.yaml      the validated subject manifest (``FREECLOTH_MANIFESTS=DIR/manifest`` rebuilds it)
     provenance/<stage>.json the manifest of every artifact it came from (params, input keys, hashes, libraries)
+    .freecloth-export.json  what wrote the folder (subject, artifact keys) and every file it wrote (size, sha256)
 
 The folder is built under a temp name beside DIR and renamed into place; every copied file is re-hashed against the
-artifact manifest on the way. The same artifacts give a byte-identical folder.
+artifact manifest on the way. The same artifacts give a byte-identical folder. An existing DIR is replaced only when
+its marker proves that freecloth wrote every file in it, unchanged (`_owned_export`); of the old folder only those
+files are deleted. A temp folder left by kill -9 holds a marker from the start and is recorded in the cache's
+``tmp/`` (`Cache.outside_tmp`): the next export of DIR or `gc` removes it.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ def make_config(
     epochs: int | None = None,
     device: str = "auto",
     ablation: str | None = None,
-    seed: int = 0,
+    seed: int | None = None,
     base: TrainConfig | None = None,
     amp: bool | None = None,
 ) -> TrainConfig:
@@ -53,8 +53,8 @@ def make_config(
     if epochs is not None:
         flags["epochs"] = epochs
     # --seed / --device win when given explicitly (not their defaults), else the file's (or stored) value stays
-    if seed != 0 or (base is None and "seed" not in file_fields):
-        flags["seed"] = seed
+    if seed is not None or (base is None and "seed" not in file_fields):
+        flags["seed"] = 0 if seed is None else seed
     if device != "auto" or (base is None and "device" not in file_fields):
         flags["device"] = device
     if ablation == "deform-only":
@@ -119,7 +119,7 @@ def print_parameter_report(report: dict[str, dict[str, int]], model: Any, consol
 
 def train_command(
     subject: str,
-    preset: str = "tiny",
+    preset: str | None = None,
     config: Path | None = None,
     epochs: int | None = None,
     device: str = "auto",
@@ -127,7 +127,7 @@ def train_command(
     ablation: str | None = None,
     run_dir: Path | None = None,
     dry_run: bool = False,
-    seed: int = 0,
+    seed: int | None = None,
     amp: bool | None = None,
     cache: Any = None,
     run_dag: Callable[..., dict[str, Any]] | None = None,
@@ -144,6 +144,7 @@ def train_command(
     cache, hence the run directory, must be on a filesystem the nodes share."""
     from model.train import distributed
 
+    given_preset, preset = preset, preset or "tiny"  # None: not given (a resume keeps the stored one)
     cfg = make_config(preset, config, epochs, device, ablation, seed, amp=amp)
     resolve_device(cfg.device)  # fail before any preprocessing
     if run_dag is None:
@@ -160,8 +161,8 @@ def train_command(
             if cache is None:
                 raise FreeclothError("train: no --run-dir and no cache to put the run in")
             run_dir = Path(cache.root) / "runs" / f"{subject_id}-{cfg.run_name}"
-        args = (cfg, shards_dir, subject_id, Path(run_dir), preset, config, epochs, device, resume, ablation, dry_run,
-                seed, amp)  # fmt: skip
+        args = (cfg, shards_dir, subject_id, Path(run_dir), given_preset, config, epochs, device, resume, ablation,
+                dry_run, seed, amp)  # fmt: skip
         if on_ray and not dry_run:
             return _train_on_ray(executor, cfg, subject_id, Path(run_dir), args, cpus, console)
         return _train(*args, console if world.main else None)
@@ -246,27 +247,33 @@ def _train(
     shards_dir: Path,
     subject_id: str,
     run_dir: Path,
-    preset: str,
+    given_preset: str | None,
     config: Path | None,
     epochs: int | None,
     device: str,
     resume: bool,
     ablation: str | None,
     dry_run: bool,
-    seed: int,
+    seed: int | None,
     amp: bool | None,
     console: Any | None,
 ) -> TrainResult | dict[str, dict[str, int]]:
     ckpt_path = run_dir / CHECKPOINT
+    preset = given_preset or cfg.preset
     if resume:
         if not ckpt_path.is_file():
             raise FreeclothError(
                 f"{run_dir}: nothing to resume (no {CHECKPOINT}: the run never reached a checkpoint); train without "
                 "--resume"
             )
-        if config is None:  # continue with the stored config; flags may change epochs/device
-            stored = TrainConfig.model_validate(load_checkpoint(ckpt_path)["config"])
-            cfg = make_config(preset, None, epochs, device, ablation, seed, base=stored, amp=amp)
+        stored = TrainConfig.model_validate(load_checkpoint(ckpt_path)["config"])
+        if config is not None and given_preset is None:  # the file's overrides apply to the run's own preset
+            cfg = make_config(stored.preset, config, epochs, device, ablation, seed, amp=amp)
+        if config is None:  # continue with the stored config; flags may change only what RESUME_MUTABLE names
+            # one rule for every option the checkpoint fixes: given and different is refused (by the loop, naming
+            # it); --preset is one of them (without --config it would otherwise be ignored)
+            base = stored if given_preset in (None, stored.preset) else TrainConfig.from_preset(given_preset)
+            cfg = make_config(base.preset, None, epochs, device, ablation, seed, base=base, amp=amp)
     from model.train.checkpoints import build_model
     from model.train.loop import train
 

@@ -71,4 +71,11 @@ def validation_msg(err: dict) -> str:  # type: ignore[type-arg]
     text_nan = isinstance(v, str) and v.strip().lower() in ("nan", "+nan", "-nan")
     if (isinstance(v, float) and math.isnan(v)) or text_nan:
         return "not a number (NaN)"
-    return str(err.get("msg", "invalid"))
+    return str(err.get("msg", "invalid")).removeprefix("Value error, ")
+
+
+def one_line(text: str) -> str:
+    """Control characters (a YAML key may hold a newline) escaped, so that an error stays one line."""
+    import re
+
+    return re.sub(r"[\x00-\x1f\x7f]", lambda m: repr(m.group())[1:-1], text)

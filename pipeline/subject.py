@@ -349,10 +349,14 @@ def manifests_dir() -> Path:
 def find_subject(ref: str) -> Subject:
     """A subject by id (looked up in manifests_dir()) or by path to a YAML file."""
     p = Path(ref)
-    if p.suffix in (".yaml", ".yml") and p.exists():
-        return load_subject(p)
-    cand = manifests_dir() / f"{ref}.yaml"
-    if not cand.is_file():
+    try:  # an id too long for a file name (or holding a NUL) names no manifest
+        if p.suffix in (".yaml", ".yml") and p.exists():
+            return load_subject(p)
+        cand = manifests_dir() / f"{ref}.yaml"
+        found = cand.is_file()
+    except (OSError, ValueError):
+        found = False
+    if not found:
         known = ", ".join(sorted(q.stem for q in manifests_dir().glob("*.yaml"))) or "none"
         raise FreeclothError(f"unknown subject '{ref}' (manifests in {manifests_dir()}: {known})")
     return load_subject(cand)

@@ -101,3 +101,46 @@ def test_interrupted_export_leaves_the_target_as_it_was(demo_pipeline, tmp_path:
         "next: run the same command again"
     ]
     assert os.listdir(tmp_path) == []
+
+
+def test_interrupted_stage_keeps_the_finished_ones_and_says_so(tmp_path: Path) -> None:
+    """A stage interrupted midway leaves no temp folder; the line names it and
+    the stages already cached; the next run does only the rest."""
+    from types import SimpleNamespace
+
+    from pydantic import BaseModel
+
+    from pipeline.engine.cache import Cache, Pipeline, Stage
+    from pipeline.errors import interrupt_line
+
+    class P(BaseModel):
+        a: int = 0
+
+    calls: list[str] = []
+
+    def run_a(ctx) -> dict:
+        calls.append("a")
+        (ctx.out_dir / "a.txt").write_text("a")
+        return {}
+
+    def run_b(ctx) -> dict:
+        calls.append("b")
+        (ctx.out_dir / "part.txt").write_text("half")
+        if len(calls) < 3:
+            raise KeyboardInterrupt
+        (ctx.out_dir / "b.txt").write_text("b")
+        return {}
+
+    pipe = Pipeline([Stage("a", "1", (), lambda s: P(), run_a, outputs=("a.txt",)),
+                     Stage("b", "1", ("a",), lambda s: P(), run_b, outputs=("b.txt",))])  # fmt: skip
+    cache = Cache(tmp_path / "c")
+    subject = SimpleNamespace(id="subj")
+    with pytest.raises(KeyboardInterrupt) as e:
+        pipe.run(subject, cache, ["b"])
+    assert interrupt_line(e.value) == (
+        "interrupted (Ctrl-C): stage b of subj; kept: the stages done are cached (a); the unfinished b left nothing; "
+        "next: run the same command again (cached stages are not redone)"
+    )
+    assert os.listdir(cache.root / "tmp") == [] and not (cache.root / "artifacts" / "b").exists()
+    res = pipe.run(subject, cache, ["b"])
+    assert calls == ["a", "b", "b"] and res["a"].status == "cached" and res["b"].status == "ran"

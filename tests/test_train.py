@@ -255,7 +255,7 @@ def test_train_command_errors(small_shards: Path, tmp_path: Path) -> None:
         train_command(subject="s", preset="huge", **kw)
     bad = tmp_path / "bad.yaml"
     bad.write_text("epochs: 3\nlearning_rate: 0.1\n")
-    with pytest.raises(FreeclothError, match=r"bad\.yaml: learning_rate: Extra inputs"):
+    with pytest.raises(FreeclothError, match=r"bad\.yaml: learning_rate: unknown key"):
         train_command(subject="s", preset="tiny", config=bad, **kw)
     bad.write_text("model:\n  decoder:\n    width: 3\n")
     with pytest.raises(FreeclothError, match=r"bad\.yaml: model: .*unknown key"):

@@ -96,7 +96,10 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:
-        raise FreeclothError(f"{p}: unreadable checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+        # torch's first sentence says what failed; the rest (up to 400 characters of advice on weights_only) does not
+        first = (str(e).strip().splitlines() or [""])[0].split(". ")[0]
+        first = first if len(first) <= 100 else first[:97] + "..."
+        raise FreeclothError(f"{p}: unreadable checkpoint ({type(e).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise FreeclothError(f"{p}: not a freecloth checkpoint (format {CHECKPOINT_FORMAT})")
     return ckpt

@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from model.net.config import ModelConfig, model_config
 from model.train.losses import LossWeights
 from pipeline.engine.io import DuplicateKeyError, load_yaml
-from pipeline.errors import FreeclothError, validation_msg
+from pipeline.errors import FreeclothError, one_line, validation_msg
 
 __all__ = [
     "ABLATIONS",
@@ -173,11 +173,11 @@ class TrainConfig(_Strict):
         except ValidationError as e:
             err = e.errors()[0]
             loc = ".".join(str(p) for p in err["loc"])
-            raise FreeclothError(f"{source}: {loc}: {validation_msg(dict(err))}") from None
+            raise FreeclothError(one_line(f"{source}: {loc}: {validation_msg(dict(err))}")) from None
         try:
             cfg.get_model_config()
         except FreeclothError as e:
-            raise FreeclothError(f"{source}: model: {e}") from None
+            raise FreeclothError(one_line(f"{source}: model: {e}")) from None
         return cfg
 
     def get_model_config(self, garment: str | None = None) -> ModelConfig:
@@ -224,6 +224,12 @@ def load_config_file(path: Path | str) -> dict[str, Any]:
         text = p.read_text()
     except FileNotFoundError:
         raise FreeclothError(f"{p}: config file not found") from None
+    except IsADirectoryError:
+        raise FreeclothError(f"{p}: is a folder, not a config file") from None
+    except UnicodeDecodeError as e:
+        raise FreeclothError(f"{p}: byte {e.start}: not UTF-8 text") from None
+    except OSError as e:
+        raise FreeclothError(f"{p}: unreadable ({e.strerror})") from None
     try:
         if p.suffix.lower() == ".json":
             data = json.loads(text, object_pairs_hook=_unique_keys)

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from pydantic import BaseModel
 from torch.utils.data import DataLoader
 
 from model.net.freecloth import FreeCloth
@@ -213,11 +214,25 @@ def _resume_checkpoint(cfg: TrainConfig, run_dir: Path, key: str) -> dict[str, A
         )
     stored = TrainConfig.model_validate(ckpt["config"])
     changed = sorted(
-        k for k in TrainConfig.model_fields if k not in RESUME_MUTABLE and getattr(stored, k) != getattr(cfg, k)
+        (k for k in TrainConfig.model_fields if k not in RESUME_MUTABLE and getattr(stored, k) != getattr(cfg, k)),
+        key=lambda k: (k != "preset", k),  # a preset changes many fields: name it first
     )
     if changed:
-        raise FreeclothError(f"{ckpt_path}: cannot resume with a different config: {', '.join(changed)}")
+        what = ", ".join(f"{k} ({_brief(getattr(stored, k))} → {_brief(getattr(cfg, k))})" for k in changed[:4])
+        more = f" and {len(changed) - 4} more" if len(changed) > 4 else ""
+        raise FreeclothError(
+            f"{ckpt_path}: cannot resume with a different config: {what}{more} (a resume keeps every option its "
+            f"checkpoint fixes; only {', '.join(sorted(RESUME_MUTABLE))} may change)"
+        )
     return ckpt
+
+
+def _brief(v: Any) -> str:
+    """A config value for an error line: short values whole, sections by name."""
+    if isinstance(v, BaseModel | dict):
+        return "changed"
+    text = str(v)
+    return text if len(text) <= 24 else text[:21] + "..."
 
 
 def _device_skinning(

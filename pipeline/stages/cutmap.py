@@ -21,7 +21,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.spatial import cKDTree
 
 from pipeline.body.geometry import OrthoCamera, barycentric_interpolate, normalize, vertex_normals
@@ -51,6 +51,20 @@ class CutmapParams(BaseModel):
     vote_radius: float = Field(0.015, ge=0.0, le=0.2, description="radius of the final majority vote")
     closing: bool = True
     loose_parts: tuple[int, ...] = DEFAULT_LOOSE_PARTS
+
+    @field_validator("loose_parts")
+    @classmethod
+    def _known_parts(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        """An unknown code or an empty list would silently leave the generated region empty."""
+        known = sorted(int(p) for p in Part)
+        if not v:
+            raise ValueError("empty: no part could be generated (the generated region would be empty)")
+        bad = sorted({p for p in v if p not in known})
+        if bad:
+            raise ValueError(f"unknown part code(s) {bad} (body parts are {known[0]}-{known[-1]})")
+        if len(set(v)) != len(v):
+            raise ValueError("a part is listed twice")
+        return v
 
 
 # --------------------------------------------------------------------------------------------------------------------
