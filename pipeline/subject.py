@@ -59,11 +59,14 @@ class BodySpec(Strict):
         return data
 
 
+SEED_MAX = 2**32 - 1  # numpy's SeedSequence takes no negative seed; one range for every seed freecloth reads
+
+
 class SequenceSpec(Strict):
     name: str = Field(min_length=1)
     kind: Literal["walk", "random", "rest"]
     frames: int = Field(ge=1, le=10000)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SEED_MAX)
     split: Literal["train", "test"]
 
 
@@ -83,7 +86,7 @@ class ScanSpec(Strict):
 class FramesSpec(Strict):
     sequences: list[SequenceSpec] = Field(default_factory=list)  # demo only; ReSynth frames come from its folders
     scan_points: int = Field(40000, ge=1000, le=1_000_000)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SEED_MAX)
     scan: ScanSpec = ScanSpec()
 
     @model_serializer(mode="wrap")

@@ -104,3 +104,29 @@ def test_read_only_cache_serves_read_only_work(demo_pipeline, tmp_path: Path) ->
         "built in it; use a writable --cache-dir (or build it where the cache is writable)"
     )
     assert (out / "SHA256SUMS").is_file() and (tmp_path / "v.html").is_file()
+
+
+def test_train_on_a_shard_damaged_inside_says_how_to_rebuild(tmp_path: Path, tmp_path_factory, body_model) -> None:
+    """Damage the footer check cannot see (a flipped byte inside a scan page, same size): training finds it by the
+    column checksum and the line says how to rebuild the shards."""
+    from test_freecloth_model import session_synthetic_shards
+    from test_user_files import _fake_dag
+
+    from commands.train import train_command
+    from pipeline.errors import ArtifactError
+
+    src = session_synthetic_shards(tmp_path_factory, body_model)
+    shards = tmp_path / "shards"
+    shutil.copytree(src, shards)
+    scan = sorted(shards.glob("train/scan-*.parquet"))[0]
+    data = bytearray(scan.read_bytes())
+    data[len(data) // 3] ^= 0xFF
+    scan.write_bytes(bytes(data))
+    conf = tmp_path / "c.yaml"
+    conf.write_text("batch_size: 3\ncheckpoint_every: 0\nnum_workers: 0\n")
+    with pytest.raises(ArtifactError) as e:
+        train_command(subject="subj", preset="tiny", config=conf, epochs=1, device="cpu", run_dir=tmp_path / "run",
+                      run_dag=_fake_dag(shards))  # fmt: skip
+    msg = str(e.value)
+    assert str(scan) in msg and msg.endswith("rebuild the shards: freecloth preprocess subject subj --force shards")
+    assert not (tmp_path / "run").exists()

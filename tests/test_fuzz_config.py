@@ -278,7 +278,10 @@ COMMAND_LINES = [
 
 @pytest.mark.parametrize("cache_kind", ["file", "devnull", "under-a-file"])
 def test_a_file_as_cache_dir_is_one_line_for_every_command(tmp_path: Path, cache_kind: str) -> None:
+    from conftest import write_small_manifest
+
     (tmp_path / "m").mkdir()
+    write_small_manifest(tmp_path / "m", "s")  # a real subject: each command gets as far as the cache
     f = tmp_path / "a-file"
     f.write_bytes(b"not a cache")
     cache = {"file": f, "devnull": Path("/dev/null"), "under-a-file": f / "sub"}[cache_kind]
@@ -305,3 +308,25 @@ def test_error_lines_stay_short_and_keep_the_field(tmp_path: Path) -> None:
     with pytest.raises(FreeclothError) as e:
         load_checkpoint(ckpt)
     assert str(e.value).startswith(f"{ckpt}: unreadable checkpoint (") and len(str(e.value)) < 120 + len(str(ckpt))
+
+
+def test_manifest_values_checked_for_meaning(tmp_path: Path) -> None:
+    """A seed numpy will not take, NaN, a duplicated section, a cut map with no loose part: one line each, at load."""
+    from conftest import SMALL_MANIFEST
+
+    from pipeline.subject import load_subject
+
+    good = SMALL_MANIFEST.format(id="t", garment="skirt")
+    p = tmp_path / "t.yaml"
+    for text, want in [
+        (good.replace("seed: 5", "seed: -5"), "frames.sequences.2.seed: Input should be greater than or equal to 0"),
+        (good.replace("scan_points: 8000", "scan_points: .nan"), "frames.scan_points: not a number (NaN)"),
+        (good + "stages:\n  render: {resolution: 256}\n", "duplicate key 'stages'"),
+        (good + "  cutmap: {loose_parts: []}\n", "stages.cutmap.loose_parts: empty: no part could be generated"),
+        (good + "  cutmap: {loose_parts: [0, 42]}\n", "stages.cutmap.loose_parts: unknown part code(s) [42]"),
+    ]:
+        p.write_text(text)
+        with pytest.raises(FreeclothError) as e:
+            s = load_subject(p)
+            s.stage_models()
+        assert want in str(e.value) and "\n" not in str(e.value), (want, str(e.value))

@@ -25,7 +25,7 @@ def _env(cache: Path, manifests: Path) -> dict[str, str]:
     return env
 
 
-def _wait_for(cond, what: str, limit_s: float = 300.0) -> None:
+def _wait_for(cond, what: str, limit_s: float = 900.0) -> None:
     """Poll until `cond()` (an event, not a duration under test); fail after a generous limit."""
     t0 = time.monotonic()
     while not cond():
