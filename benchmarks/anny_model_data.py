@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import lzma
 import os
 import sys
@@ -58,8 +57,9 @@ def main() -> int:
             xz = lzma.compress(built, preset=6)
             atomic_write_bytes(data_dir / f"{path.name}.xz", xz)
             sums = data_dir / "SHA256SUMS"
-            lines = [ln for ln in (sums.read_text().splitlines() if sums.exists() else []) if not ln.endswith(path.name)]
-            atomic_write_bytes(sums, "".join(f"{ln}\n" for ln in sorted([*lines, f"{built_sha}  {path.name}"])).encode())
+            old = sums.read_text().splitlines() if sums.exists() else []
+            lines = sorted([*(ln for ln in old if not ln.endswith(path.name)), f"{built_sha}  {path.name}"])
+            atomic_write_bytes(sums, "".join(f"{ln}\n" for ln in lines).encode())
             for name, src in _licence_files().items():
                 atomic_write_bytes(data_dir / name, src.read_bytes())
             print(f"wrote {data_dir / (path.name + '.xz')} ({len(xz):,} bytes), SHA256SUMS, licence files")

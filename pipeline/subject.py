@@ -24,7 +24,8 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.errors import FreeclothError, ManifestError
+from pipeline.engine.io import DuplicateKeyError, load_yaml
+from pipeline.errors import FreeclothError, ManifestError, validation_msg
 
 
 class Strict(BaseModel):
@@ -58,11 +59,14 @@ class BodySpec(Strict):
         return data
 
 
+SEED_MAX = 2**32 - 1  # numpy's SeedSequence takes no negative seed; one range for every seed freecloth reads
+
+
 class SequenceSpec(Strict):
     name: str = Field(min_length=1)
     kind: Literal["walk", "random", "rest"]
     frames: int = Field(ge=1, le=10000)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SEED_MAX)
     split: Literal["train", "test"]
 
 
@@ -82,7 +86,7 @@ class ScanSpec(Strict):
 class FramesSpec(Strict):
     sequences: list[SequenceSpec] = Field(default_factory=list)  # demo only; ReSynth frames come from its folders
     scan_points: int = Field(40000, ge=1000, le=1_000_000)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SEED_MAX)
     scan: ScanSpec = ScanSpec()
 
     @model_serializer(mode="wrap")
@@ -190,7 +194,7 @@ class Subject(Strict):
             except ValidationError as e:
                 err = e.errors()[0]
                 loc = ".".join(str(x) for x in err["loc"])
-                msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+                msg = validation_msg(err)
                 raise ValueError(f"{name}.{loc}: {msg}") from None
         return out
 
@@ -226,7 +230,7 @@ class Subject(Strict):
             return GarmentSpec.model_validate(base)
         except ValidationError as e:
             err = e.errors()[0]
-            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            msg = validation_msg(err)
             raise ValueError(f"garment.{'.'.join(str(x) for x in err['loc'])}: {msg}") from None
 
     def splits(self) -> dict[str, int]:
@@ -246,9 +250,7 @@ def _format_error(path: Path, err: ValidationError) -> str:
     if e["type"] == "value_error" and not e["loc"]:  # our model validators say "<field>: <problem>" themselves
         return _one_line(f"{path}: {e['msg'].removeprefix('Value error, ')}")
     loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-    msg = e["msg"]
-    if e["type"] == "extra_forbidden":
-        msg = "unknown key"
+    msg = validation_msg(e)
     extra = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
     return _one_line(f"{path}: {loc}: {msg}{extra}")
 
@@ -258,7 +260,7 @@ def load_subject(path: Path) -> Subject:
     ManifestError('<file>: <field>: <problem>')."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = load_yaml(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ManifestError(f"{path}: file not found") from None
     except IsADirectoryError:
@@ -267,6 +269,8 @@ def load_subject(path: Path) -> Subject:
         raise ManifestError(f"{path}: byte {e.start}: not UTF-8 text") from None
     except OSError as e:
         raise ManifestError(f"{path}: unreadable ({e.strerror})") from None
+    except DuplicateKeyError as e:
+        raise ManifestError(f"{path}: {e}") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "?"
@@ -351,10 +355,14 @@ def manifests_dir() -> Path:
 def find_subject(ref: str) -> Subject:
     """A subject by id (looked up in manifests_dir()) or by path to a YAML file."""
     p = Path(ref)
-    if p.suffix in (".yaml", ".yml") and p.exists():
-        return load_subject(p)
-    cand = manifests_dir() / f"{ref}.yaml"
-    if not cand.is_file():
+    try:  # an id too long for a file name (or holding a NUL) names no manifest
+        if p.suffix in (".yaml", ".yml") and p.exists():
+            return load_subject(p)
+        cand = manifests_dir() / f"{ref}.yaml"
+        found = cand.is_file()
+    except (OSError, ValueError):
+        found = False
+    if not found:
         known = ", ".join(sorted(q.stem for q in manifests_dir().glob("*.yaml"))) or "none"
         raise FreeclothError(f"unknown subject '{ref}' (manifests in {manifests_dir()}: {known})")
     return load_subject(cand)
