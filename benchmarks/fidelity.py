@@ -12,9 +12,9 @@ normal-map MSE, NML and FID (official protocol) against the steps, mean ± std b
 
 Converged (printed per subject, variant and metric): the seed-mean of the metric changed by less than `tolerance`
 (default 2 %) of its final value over the last `window` (default 25 %) of the run's steps, i.e. between the last
-curve step S and the last curve step ≤ (1 − window)·S. Train vs eval mode: for every run with a generator, the
-trained weights predict two batches of its own training frames in train mode (batch statistics) and in eval mode
-(running statistics), and both Chamfer distances are printed; they agree when the batch suits the layer.
+curve step S and the last curve step ≤ (1 − window)·S. Train vs eval mode: for every run with a generator, at every
+curve step, the trained weights predict two batches of its own training frames in train mode (batch statistics) and
+in eval mode (running statistics), and both Chamfer distances are printed; they agree when the batch suits the layer.
 
 Resumable over several sittings: a run directory holding a checkpoint of the same config on the same shards
 continues from its step; an evaluation already written at a curve step (same config, same eval settings) is read
@@ -162,11 +162,15 @@ def evaluate_at(
     return res, time.process_time() - c0
 
 
-def gap_at(run_dir: Path, step: int, stamp: str) -> tuple[dict[str, Any], float]:
-    """`model.eval.batchstats.train_eval_gap` of the run at `step` (cached in the run directory)."""
+def gap_at(run_dir: Path, step: int, stamp: str) -> tuple[dict[str, Any] | None, float]:
+    """`model.eval.batchstats.train_eval_gap` of the run at `step` (cached in the run directory); None when the
+    run's checkpoint is at another step and nothing was cached at this one."""
     path = run_dir / f"train-eval-step{step:06d}.json"
     if path.is_file() and read_json(path).get("stamp") == stamp:
         return read_json(path), 0.0
+    at = int(load_checkpoint(run_dir / CHECKPOINT)["step"])
+    if at != step:  # the run went past this step in an earlier sitting (before the check ran at every step)
+        return None, 0.0
     c0 = time.process_time()
     gap = {**train_eval_gap(run_dir, batches=2), "stamp": stamp}
     write_json(path, gap)
@@ -385,10 +389,11 @@ def main() -> int:
                     "frames": res["frames"],
                 }
             )
-            if step == curve[-1] and not cfg.deform_only:
+            if not cfg.deform_only:  # at every step: a sitting that ends early still has the check at its last one
                 gap, cpu = gap_at(run_dir, step, stamp_of(cfg.model_dump(mode="json"), step))
                 cpu_now += cpu
-                gaps.append({"subject": subject, "variant": variant, "seed": seed, "step": step, **gap})
+                if gap is not None:
+                    gaps.append({"subject": subject, "variant": variant, "seed": seed, "step": step, **gap})
         runs = []
         for subject, variant, seed in jobs:
             budget_path = out / f"{subject}-{variant}-s{seed}" / "budget.json"
@@ -431,6 +436,7 @@ def write_report(
         f"eval mode {fmt(g['cd_eval'])}; generated points → scan {fmt(g['gen_train'])} / {fmt(g['gen_eval'])} "
         f"(1e-4 m²); mean shift of the generated points between the modes {fmt(g['gen_shift'], 1)} mm"
         for g in gaps
+        if g["step"] == done
     ]
     batch = run_config(spec, c["subjects"][0], variants[0], 0).batch_size
     status = "finished" if done == curve[-1] else f"in progress: curve done to step {done} of {curve[-1]}"
@@ -459,7 +465,7 @@ def write_report(
             curves_md,
             "## Train mode vs eval mode (two batches of training frames, symmetric squared CD)",
             "",
-            *(gap_lines or ["- (measured at the last curve step)"]),
+            *(gap_lines or ["- (no run with a generator)"]),
             "",
         ]
     )

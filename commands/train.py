@@ -297,14 +297,14 @@ def _train(
     try:
         return train(cfg, shards_dir, run_dir, resume=resume, console=console, subject=subject_id)
     except ArtifactError as e:
-        if marked:
+        if main and (marked or not resume):
             drop_if_unused(run_dir, created)
         if str(shards_dir) not in str(e):
             raise
         fix = f"rebuild the shards: freecloth preprocess subject {subject_id} --force shards"
         raise ArtifactError(f"{error_text(e)}; {fix}") from None
     except BaseException as e:
-        if marked:
+        if main and (marked or not resume):
             drop_if_unused(run_dir, created)
         if isinstance(e, KeyboardInterrupt):
             again = f"freecloth train {subject_id} --preset {preset} --run-dir {run_dir}"
@@ -385,13 +385,15 @@ def claim_run_dir(run_dir: Path, subject: str, run_name: str) -> tuple[bool, boo
 
 
 def drop_if_unused(run_dir: Path, created: bool) -> None:
-    """Undo `claim_run_dir` after a run that failed before writing any run file: its marker, and the folder when
-    this command created it (and it is empty now)."""
+    """Undo `claim_run_dir` after a run that failed before its first checkpoint: the run files it wrote (a config and
+    metrics of no checkpoint resume nothing), its marker, and the folder when this command created it (and it is
+    empty now: anything else in it is not ours and stays)."""
     import contextlib
 
-    if any((run_dir / f).exists() for f in RUN_FILES):
+    if (run_dir / CHECKPOINT).exists():
         return
-    (run_dir / RUN_MARKER).unlink(missing_ok=True)
+    for name in (*RUN_FILES, RUN_MARKER):
+        (run_dir / name).unlink(missing_ok=True)
     if created:
         with contextlib.suppress(OSError):  # not empty: something not ours appeared, kept
             run_dir.rmdir()

@@ -133,7 +133,8 @@ def test_two_processes_match_one_and_resume_across_world_sizes(demo_pipeline, de
     for key in ("loss", "chamfer", "normal", "residual", "code", "collision"):
         np.testing.assert_allclose(g[key], w[key], rtol=1e-4, err_msg=key)
     assert np.isfinite(got[2]["loss"]) and got[2]["loss"] < got[0]["loss"]
-    assert sorted(p.name for p in run.iterdir()) == ["config.json", "last.pt", "metrics.jsonl"]
+    # the run's files and the marker the command writes (commands.train.RUN_MARKER): no per-rank leftovers
+    assert sorted(p.name for p in run.iterdir()) == [".freecloth-run.json", "config.json", "last.pt", "metrics.jsonl"]
 
     res = train(cfg.with_overrides({"epochs": 2}), demo_shards, run, resume=True, subject="test-skirt", stop_after=4)
     assert (res.step, res.epoch, len(res.losses)) == (4, 1, 1)  # the 2-process checkpoint, resumed by 1 process
