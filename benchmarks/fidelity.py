@@ -53,7 +53,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import curve_png
 
-from model.eval.batchstats import train_eval_gap
+from model.eval.batchstats import settled_checkpoint, train_eval_gap
 from model.eval.protocol import evaluate_run
 from model.eval.report import protocol_names, summary
 from model.train.checkpoints import CHECKPOINT, load_checkpoint
@@ -158,6 +158,27 @@ def evaluate_at(
         raise FreeclothError(f"{run_dir}: checkpoint at step {at}, cannot evaluate step {step} (run with --fresh)")
     c0 = time.process_time()
     res = evaluate_run(run_dir, split, frames=frames, out_dir=out_dir, threads=threads, **ev)
+    write_json(stamp_path, {"stamp": stamp})
+    return res, time.process_time() - c0
+
+
+def settled_at(
+    run_dir: Path, step: int, split: str, frames: Any, ev: dict[str, Any], threads: int, stamp: str
+) -> tuple[dict[str, Any] | None, float]:
+    """The run's evaluation at `step` with its BatchNorm statistics settled on its training frames
+    (`model.eval.batchstats.settled_checkpoint` into ``settled-step<N>/``, evaluated into
+    ``eval-<split>-step<N>-settled/``): read back when its stamp matches; None when the run's checkpoint is at
+    another step and nothing was cached at this one. Returns (metrics | None, CPU seconds spent now)."""
+    out_dir = run_dir / f"eval-{split}-step{step:06d}-settled"
+    stamp_path = out_dir / "stamp.json"
+    if (out_dir / "metrics.json").is_file() and stamp_path.is_file() and read_json(stamp_path) == {"stamp": stamp}:
+        return read_json(out_dir / "metrics.json"), 0.0
+    if int(load_checkpoint(run_dir / CHECKPOINT)["step"]) != step:
+        return None, 0.0
+    c0 = time.process_time()
+    settled = run_dir / f"settled-step{step:06d}"
+    settled_checkpoint(run_dir, settled)
+    res = evaluate_run(settled, split, frames=frames, out_dir=out_dir, threads=threads, **ev)
     write_json(stamp_path, {"stamp": stamp})
     return res, time.process_time() - c0
 
@@ -327,6 +348,11 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--frames", type=int, default=None, help="evaluate only the first N test frames")
     ap.add_argument("--out", type=Path, default=None, help="default <cache>/runs/<config name>")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core machine)")
+    ap.add_argument(
+        "--settled",
+        action="store_true",
+        help="also evaluate every run at every curve step with its BatchNorm statistics settled on its training frames",
+    )
     ap.add_argument("--fresh", action="store_true", help="retrain even if a run of the same config exists")
     return ap.parse_args()
 
@@ -361,6 +387,7 @@ def main() -> int:
     t0 = time.perf_counter()
     cpu_now = 0.0
     rows: list[dict[str, Any]] = []
+    settled_rows: list[dict[str, Any]] = []
     gaps: list[dict[str, Any]] = []
     shards = {subject: shards_of(subject, cache) for subject in subjects}
     jobs = [(subject, variant, seed) for subject in subjects for variant in variants for seed in seeds]
@@ -389,6 +416,11 @@ def main() -> int:
                     "frames": res["frames"],
                 }
             )
+            if args.settled:
+                sres, cpu = settled_at(run_dir, step, split, frames, ev, args.threads, stamp)
+                cpu_now += cpu
+                if sres is not None:
+                    settled_rows.append({**rows[-1], "summary": {p: summary(sres, p) for p in protocol_names(sres)}})
             if not cfg.deform_only:  # at every step: a sitting that ends early still has the check at its last one
                 gap, cpu = gap_at(run_dir, step, stamp_of(cfg.model_dump(mode="json"), step))
                 cpu_now += cpu
@@ -408,6 +440,7 @@ def main() -> int:
         context = {
             "args": args, "spec": spec, "subjects": subjects, "variants": variants, "seeds": seeds, "curve": curve,
             "rule": rule, "split": split, "t0": t0, "cpu_now": cpu_now, "load_start": load_start, "out": out,
+            "settled": settled_rows,
         }  # fmt: skip
         write_report(rows, gaps, runs, step, context)
     return 0
@@ -438,6 +471,19 @@ def write_report(
         for g in gaps
         if g["step"] == done
     ]
+    settled = [r for r in c.get("settled", []) if r["step"] == done]
+    settled_md = (
+        [
+            f"## At step {done}, BatchNorm statistics settled on the training frames (not the official protocol)",
+            "",
+            "Every BatchNorm's running statistics recomputed over one pass of the run's training frames in batches "
+            "of its batch size, weights unchanged (`model.eval.batchstats.settled_checkpoint`), same evaluation:",
+            "",
+            table(aggregate(settled, variants), variants),
+        ]
+        if settled
+        else []
+    )
     batch = run_config(spec, c["subjects"][0], variants[0], 0).batch_size
     status = "finished" if done == curve[-1] else f"in progress: curve done to step {done} of {curve[-1]}"
     text = "\n".join(
@@ -463,6 +509,7 @@ def write_report(
             "## Curves",
             "",
             curves_md,
+            *settled_md,
             "## Train mode vs eval mode (two batches of training frames, symmetric squared CD)",
             "",
             *(gap_lines or ["- (no run with a generator)"]),
@@ -476,6 +523,7 @@ def write_report(
             "config": str(args.config), "spec": spec, "seeds": seeds, "curve": curve, "done": done, "rule": rule,
             "total_s": total, "train_cpu_s": train_cpu, "loadavg_start": list(load_start),
             "loadavg_end": list(load_end), "rows": rows, "aggregate": agg, "gaps": gaps, "runs": runs,
+            "settled": settled,
         },
     )  # fmt: skip
     print(text, flush=True)

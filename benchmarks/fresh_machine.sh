@@ -24,6 +24,7 @@ if grep -q '^install-demo:' Makefile; then step=install-demo; else step=install;
 make "$step" >"$work/install.log" 2>&1 || { tail -30 "$work/install.log"; exit 1; }
 t1=$(now)
 echo "install (make $step)$(printf '%*s' $((17 - ${#step})) '')$(secs "$t0" "$t1")   ($(grep -ci 'warning' "$work/install.log" || true) lines with 'warning')"
+(grep -i 'warning' "$work/install.log" || true) | head -5 | sed 's/^/    /'
 .venv/bin/freecloth preprocess subject demo-skirt >"$work/preprocess.log" 2>&1 || { tail -30 "$work/preprocess.log"; exit 1; }
 t2=$(now)
 grep -E '^  [a-z]+ +(ran|cached)' "$work/preprocess.log" || true

@@ -101,3 +101,37 @@ def test_train_command_warns_before_training_at_a_small_batch(demo_shards: Any, 
         )
         text = con.export_text()
         assert (f"warning: batch_size {batch}: the generator's part encoder" in text) is warned
+
+
+def test_settled_checkpoint_keeps_the_weights_and_averages_the_batch_statistics(
+    demo_shards: Any, tmp_path: Path
+) -> None:
+    from model.eval.batchstats import settled_checkpoint
+    from model.train.checkpoints import CHECKPOINT, build_model, load_checkpoint
+    from model.train.data import FrameDataset, collate
+
+    run = _run(Path(demo_shards), tmp_path / "run", 2, "batch", steps=3)
+    info = settled_checkpoint(run, tmp_path / "settled")
+    old, new = load_checkpoint(run / CHECKPOINT), load_checkpoint(tmp_path / "settled" / CHECKPOINT)
+    assert info["batch_size"] == 2 and info["frames"] == 2 * info["batches"] > 0
+    stats = [k for k in old["model"] if k.endswith(("running_mean", "running_var"))]
+    weights = [k for k in old["model"] if k not in stats and not k.endswith("num_batches_tracked")]
+    assert stats and all(torch.equal(old["model"][k], new["model"][k]) for k in weights)
+    assert any(not torch.allclose(old["model"][k], new["model"][k]) for k in stats)
+    # independently: the input of the generator's global-code BatchNorm, per batch, through a hook on the trained
+    # weights in train mode; the settled running mean is the mean of the batch means
+    model = build_model(TrainConfig.model_validate(old["config"]), old["shards"], "cpu")
+    model.load_state_dict(old["model"])
+    name, bn = next(
+        (n, m) for n, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm1d) and "part_encoder" in n
+    )
+    means: list[torch.Tensor] = []
+    bn.register_forward_hook(lambda m, inp, out: means.append(inp[0].detach().transpose(0, 1).flatten(1).mean(1)))
+    ds = FrameDataset(old["shards"], "train", {"verts": ("xyz", "transform")})
+    model.train()
+    with torch.no_grad():
+        for s in range(0, info["frames"], 2):
+            b = collate([ds[i] for i in range(s, s + 2)])
+            model(b["verts_xyz"], b["verts_transform"])
+    want = torch.stack(means).mean(0)
+    assert torch.allclose(new["model"][f"{name}.running_mean"], want, atol=1e-5)

@@ -17,11 +17,11 @@ from typing import Any
 import torch
 
 from model.net import ops
-from model.train.checkpoints import CHECKPOINT, build_model, load_checkpoint
+from model.train.checkpoints import CHECKPOINT, build_model, load_checkpoint, save_checkpoint
 from model.train.config import TrainConfig
 from model.train.data import FrameDataset, collate
 
-__all__ = ["settle_running_stats", "train_eval_gap"]
+__all__ = ["settle_running_stats", "settled_checkpoint", "train_eval_gap"]
 
 
 @torch.no_grad()
@@ -40,6 +40,27 @@ def settle_running_stats(model: torch.nn.Module, batches: list[dict[str, torch.T
     model.train(was)
     for m, mom in zip(norms, saved, strict=True):
         m.momentum = mom
+
+
+@torch.no_grad()
+def settled_checkpoint(run_dir: Path | str, out_dir: Path | str) -> dict[str, Any]:
+    """Write ``out_dir/last.pt``: the run's checkpoint with every BatchNorm's running statistics replaced by their
+    average over one pass of its training frames in batches of its own batch size (`settle_running_stats`; the
+    weights are the trained ones, untouched), so it evaluates (`freecloth eval`, `evaluate_run`) like the run with
+    statistics that belong to its final weights instead of a momentum average over the last steps of training.
+    Returns {"frames", "batches", "batch_size"} of the pass."""
+    ckpt = load_checkpoint(Path(run_dir) / CHECKPOINT)
+    cfg = TrainConfig.model_validate(ckpt["config"])
+    model = build_model(cfg, ckpt["shards"], "cpu")
+    model.load_state_dict(ckpt["model"])
+    bsz = int(cfg.batch_size)
+    ds = FrameDataset(ckpt["shards"], "train", {"verts": ("xyz", "transform")})
+    data = [collate([ds[i] for i in range(s, s + bsz)]) for s in range(0, len(ds) - bsz + 1, bsz)]
+    settle_running_stats(model, data)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(out / CHECKPOINT, {**ckpt, "model": model.state_dict()})
+    return {"frames": len(data) * bsz, "batches": len(data), "batch_size": bsz}
 
 
 @torch.no_grad()
