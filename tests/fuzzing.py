@@ -10,8 +10,10 @@ FREECLOTH_FUZZ_SCALE (default 25) times more examples per test, freshly random e
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
+from typing import Any
 
 from hypothesis import HealthCheck, settings
 
@@ -40,3 +42,24 @@ def assert_one_line(exc: BaseException, path: Path | str) -> None:
     msg = str(exc)
     assert "\n" not in msg, msg
     assert str(path) in msg or Path(path).name in msg, f"{path} not named in: {msg}"
+
+
+def mutate(doc: dict, path: tuple, op: str, value: Any, root_key: str | None = None) -> dict:
+    """A deep copy of `doc` with the value at `path` deleted (op "delete"), given an unknown key / item ("add") or
+    replaced by `value`; the empty path leaves `doc` as it is, or with `op` "add" and `root_key` adds that key."""
+    doc = copy.deepcopy(doc)
+    if not path:
+        return {**doc, root_key: value} if op == "add" and root_key else doc
+    parent = doc
+    for k in path[:-1]:
+        parent = parent[k]
+    last = path[-1]
+    if op == "delete":
+        del parent[last]
+    elif op == "add" and isinstance(parent[last], dict):
+        parent[last]["zz_unknown"] = value
+    elif op == "add" and isinstance(parent[last], list):
+        parent[last].append(value)
+    else:
+        parent[last] = value
+    return doc

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 import yaml
-from fuzzing import assert_one_line, fuzz
+from fuzzing import assert_one_line, fuzz, mutate
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -72,25 +72,6 @@ def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
     return out
 
 
-def _mutate(doc: dict, path: tuple, op: str, value: Any) -> dict:
-    doc = copy.deepcopy(doc)
-    if not path:
-        return doc
-    parent = doc
-    for k in path[:-1]:
-        parent = parent[k]
-    last = path[-1]
-    if op == "delete":
-        del parent[last]
-    elif op == "add" and isinstance(parent[last], dict):
-        parent[last]["zz_unknown"] = value
-    elif op == "add" and isinstance(parent[last], list):
-        parent[last].append(value)
-    else:
-        parent[last] = value
-    return doc
-
-
 @fuzz(60)
 @given(tree=trees, suffix=st.sampled_from([".yaml", ".json"]))
 def test_random_config_trees(tmp_path_factory, tree: Any, suffix: str) -> None:
@@ -106,7 +87,7 @@ def test_mutated_full_configs(tmp_path_factory, data: st.DataObject) -> None:
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
         path = data.draw(st.sampled_from(_paths(doc)), label="path")
         op = data.draw(st.sampled_from(["replace", "delete", "add"]), label="op")
-        doc = _mutate(doc, path, op, data.draw(trees, label="value"))
+        doc = mutate(doc, path, op, data.draw(trees, label="value"))
     p = tmp_path_factory.mktemp("c") / "train.yaml"
     p.write_text(yaml.safe_dump(doc, sort_keys=False))
     cfg = check_config(p)

@@ -6,12 +6,11 @@ ManifestError naming the file — never another exception.
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 from typing import Any
 
 import yaml
-from fuzzing import assert_one_line, fuzz
+from fuzzing import assert_one_line, fuzz, mutate
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -74,25 +73,6 @@ def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
     return out
 
 
-def _mutate(doc: dict, path: tuple, op: str, value: Any) -> dict:
-    doc = copy.deepcopy(doc)
-    if not path:
-        return doc if op == "delete" else {**doc, "bogus": value} if op == "add" else doc
-    parent = doc
-    for k in path[:-1]:
-        parent = parent[k]
-    last = path[-1]
-    if op == "delete":
-        del parent[last]
-    elif op == "add" and isinstance(parent[last], dict):
-        parent[last]["zz_unknown"] = value
-    elif op == "add" and isinstance(parent[last], list):
-        parent[last].append(value)
-    else:
-        parent[last] = value
-    return doc
-
-
 @fuzz(120)
 @given(data=st.data(), name=st.sampled_from(sorted(DEMOS)))
 def test_mutated_demo_manifests(tmp_path_factory, data: st.DataObject, name: str) -> None:
@@ -100,7 +80,7 @@ def test_mutated_demo_manifests(tmp_path_factory, data: st.DataObject, name: str
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
         path = data.draw(st.sampled_from(_paths(doc)), label="path")
         op = data.draw(st.sampled_from(["replace", "delete", "add"]), label="op")
-        doc = _mutate(doc, path, op, data.draw(trees, label="value"))
+        doc = mutate(doc, path, op, data.draw(trees, label="value"), "bogus")
     p = tmp_path_factory.mktemp("m") / f"{name}.yaml"
     p.write_text(yaml.safe_dump(doc, sort_keys=False))
     s = check(p)

@@ -65,10 +65,12 @@ def settled_checkpoint(run_dir: Path | str, out_dir: Path | str) -> dict[str, An
 
 @torch.no_grad()
 def train_eval_gap(
-    run_dir: Path | str, batches: int = 2, batch_size: int | None = None, settle: bool = False
+    run_dir: Path | str, batches: int = 2, batch_size: int | None = None, settle: bool = False, split: str = "train"
 ) -> dict[str, Any]:
-    """Predict `batches` batches of the run's training frames (frames 0, 1, …; `batch_size` default: the run's) in
-    train and in eval mode, without flips, condition set 0, and score both against the scans.
+    """Predict `batches` batches of the run's `split` frames (frames 0, 1, …; `batch_size` default: the run's) in
+    train and in eval mode, without flips, condition set 0, and score both against the scans. `settle`: the running
+    statistics are first recomputed on these batches (`settle_running_stats`), so what is left of the gap is the batch
+    statistics themselves, not their lag behind the weights.
 
     Returns {"batch_size", "frames", "cd_train", "cd_eval" (whole cloud, mean over frames, 1e-4 m²),
     "gen_train", "gen_eval" (generated points → scan, one-sided mean squared distance, 1e-4 m²; None without a
@@ -78,7 +80,7 @@ def train_eval_gap(
     model = build_model(cfg, ckpt["shards"], "cpu")
     model.load_state_dict(ckpt["model"])
     bsz = int(batch_size or cfg.batch_size)
-    ds = FrameDataset(ckpt["shards"], "train", {"verts": ("xyz", "transform"), "scan": ("xyz", "normal")})
+    ds = FrameDataset(ckpt["shards"], split, {"verts": ("xyz", "transform"), "scan": ("xyz", "normal")})
     n = min(len(ds), batches * bsz)
     sums = {"cd_train": 0.0, "cd_eval": 0.0, "gen_train": 0.0, "gen_eval": 0.0, "gen_shift": 0.0}
     frames = 0
