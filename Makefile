@@ -60,8 +60,9 @@ bench: install
 	$(BIN)/python benchmarks/view.py
 	$(BIN)/python benchmarks/timings.py
 
-fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds, sim-longdress (CPU, ~1 h 10 min)
-	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml
+fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds, sim-longdress (CPU, ~2 h)
+	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml --settled
+	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu_equal.yaml
 
 fidelity-full: install  ## the same at the paper's N_g on sim-longdress, sim-skirt, demo-longdress (CPU: many hours)
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity.yaml

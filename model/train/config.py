@@ -211,7 +211,7 @@ def generated_points_for(setting: str | int | None, garment: str | None) -> int 
 # Below this batch the generator's batch-normalised global code makes training and evaluation different networks.
 # benchmarks/batch_norm.py (demo-skirt, 240 frame visits, 2 seeds), the same weights on training frames with settled
 # running statistics: eval-mode CD above train-mode CD by +63 % at batch 2, +11 % at 4, +11 % at 8 (GroupNorm: -9 %,
-# -5 %, -3 %). The official code trains at 8.
+# -5 %, -4 %). The official code trains at 8.
 BATCH_NORM_MIN_BATCH = 4
 
 
