@@ -35,9 +35,9 @@ STATE = State()
 
 
 def _console(stderr: bool = False) -> Any:
-    from rich.console import Console
+    from commands.dagrun import console
 
-    return Console(stderr=stderr, soft_wrap=True)  # -q silences progress bars, never results
+    return console(stderr)
 
 
 @app.callback()
@@ -57,56 +57,16 @@ def _main(
 
 
 def _cache() -> Any:
-    from pipeline.dag import use_hash_memo
-    from pipeline.engine.cache import Cache
+    from commands.dagrun import open_cache
 
-    use_hash_memo(STATE.cache_dir)  # user files' hashes, remembered across commands (keys stay content)
-    return Cache(STATE.cache_dir)
+    return open_cache(STATE.cache_dir)
 
 
-class RichReporter:
-    """Shows one progress row per stage (rich), 'cached' for those that did no work."""
+def _reporter() -> Any:
+    """The stage bars of this invocation (none with -q)."""
+    from commands.dagrun import RichReporter
 
-    def __init__(self) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.progress = Progress(
-            TextColumn("{task.description:<10}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[status]}"),
-            TimeElapsedColumn(),
-            console=_console(stderr=True),
-            disable=STATE.verbosity < 0,
-        )
-        self.tasks: dict[str, Any] = {}
-
-    def __enter__(self) -> RichReporter:
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.progress.stop()
-
-    def stage_start(self, stage: str, key: str, cached: bool) -> None:
-        self.tasks[stage] = self.progress.add_task(stage, total=1, status="cached" if cached else f"running {key[:10]}")
-
-    def stage_total(self, stage: str, total: int) -> None:
-        self.progress.update(self.tasks[stage], total=max(total, 1), completed=0)
-
-    def stage_advance(self, stage: str, n: int = 1) -> None:
-        self.progress.advance(self.tasks[stage], n)
-
-    def stage_status(self, stage: str, text: str) -> None:
-        # on the row while it runs, and kept as a line above the bars: it is one-time work the user should see
-        self.progress.update(self.tasks[stage], status=text)
-        if not self.progress.disable:
-            self.progress.console.print(f"{stage}: {text}", markup=False, highlight=False)
-
-    def stage_done(self, stage: str, key: str, status: str, seconds: float) -> None:
-        t = self.tasks[stage]
-        total = self.progress.tasks[self.progress.task_ids.index(t)].total or 1
-        self.progress.update(t, completed=total, status=status if status == "cached" else f"done {key[:10]}")
+    return RichReporter(quiet=STATE.verbosity < 0)
 
 
 def _run_dag(
@@ -117,22 +77,11 @@ def _run_dag(
     executor: Any = None,
     close: bool = True,
 ) -> dict[str, Any]:
-    """Build `targets` of a subject with the rich stage bars; `close=False` leaves the executor open (for the
-    caller's own tasks after it)."""
-    from pipeline.dag import PIPELINE
-    from pipeline.subject import find_subject
+    """`commands.dagrun.run_dag` with this invocation's cache and verbosity (the callback train, export and view
+    take)."""
+    from commands.dagrun import run_dag
 
-    subject = find_subject(subject_id)
-    cache = _cache()
-    try:
-        with RichReporter() as rep:
-            res = PIPELINE.run(
-                subject, cache, targets, force=force or [], reporter=rep, workers=workers, executor=executor
-            )
-    finally:
-        if executor is not None and close:
-            executor.close()
-    return {"subject": subject, "results": res, "cache": cache}
+    return run_dag(subject_id, targets, STATE.cache_dir, STATE.verbosity < 0, force, workers, executor, close)
 
 
 EXECUTOR_HELP = "local (this machine: a process pool of --workers) | ray (Ray tasks; see --ray-address)."
@@ -147,17 +96,6 @@ def _executor(name: str, workers: int, ray_address: str | None) -> Any:
     return make_executor(name, workers, ray_address)
 
 
-def _print_results(results: dict[str, Any]) -> None:
-    con = _console()
-    ran = [n for n, r in results.items() if r.status == "ran"]
-    for n, r in results.items():
-        con.print(f"  {n:<8} {r.status:<6} {r.key[:12]}  {r.seconds:7.2f} s")
-        for note in r.artifact.manifest.get("stats", {}).get("notes", []):  # choices a stage made (ReSynth)
-            con.print(f"           {note}", markup=False, highlight=False)
-    if not ran:
-        con.print("nothing to do: every stage was cached")
-
-
 @preprocess_app.command("subject")
 def preprocess_subject(
     subject: Annotated[str, typer.Argument(help="Subject id (manifests/ID.yaml) or a manifest path.")],
@@ -170,7 +108,9 @@ def preprocess_subject(
     """Build every missing artifact of SUBJECT up to --until (default: the training shards)."""
     ex = _executor(executor, workers, ray_address if executor == "ray" else None)
     out = _run_dag(subject, [until], force, workers, ex)
-    _print_results(out["results"])
+    from commands.dagrun import print_results
+
+    print_results(out["results"], quiet=STATE.verbosity < 0)
 
 
 @preprocess_app.command("all")
@@ -190,7 +130,7 @@ def preprocess_all(
 
     ex = _executor(executor, workers, ray_address if executor == "ray" else None)
     code = preprocess_all_command(
-        pattern, until, force or [], ex, _cache(), RichReporter, _console(), _console(stderr=True)
+        pattern, until, force or [], ex, _cache(), _reporter, _console(), _console(stderr=True)
     )
     if code:
         raise typer.Exit(code)
@@ -210,7 +150,7 @@ def cutmap(
     """Build the clothing-cut map of SUBJECT; print label counts and, for demo subjects, accuracy against the GT."""
     from commands.cutmap import cutmap_command
 
-    cutmap_command(subject, viz, segmenter, sam_encoder, sam_decoder, out, _cache(), RichReporter, _console())
+    cutmap_command(subject, viz, segmenter, sam_encoder, sam_decoder, out, _cache(), _reporter, _console())
 
 
 @sam_app.command("export")

@@ -237,7 +237,7 @@ def dataset_card(subject: Any, arts: dict[str, Artifact], root: Path) -> str:
     out = ["---\n" + yaml.safe_dump(header, sort_keys=False) + "---\n"]
     out.append(f"# {subject.id}: clothed-human point data for FreeCloth\n\n")
     what = subject.description or subject.id
-    garment = subject.garment.get("type", "scan") if subject.source == "demo" else "ReSynth scan"
+    garment = (subject.garment_type() or "scan") if subject.source == "demo" else "ReSynth scan"
     out.append(
         f"{what}. Source: {subject.source}; body model: {subject.body.model}; garment: {garment}. Made by the "
         "preprocessing DAG of freecloth (training data for the FreeCloth model, arXiv:2411.19942) from the manifest "

@@ -106,7 +106,7 @@ def list_command(json_out: bool, console: Any) -> int:
         if isinstance(s, Exception):
             rows.append({"id": path.stem, "error": str(s)})
             continue
-        garment = s.garment.get("type", "-") if s.source == "demo" else "scan"
+        garment = (s.garment_type() or "-") if s.source == "demo" else "scan"
         rows.append({"id": s.id, "source": s.source, "garment": garment, **subject_counts(s)})
     if json_out:
         print(json.dumps(rows, indent=2))

@@ -11,10 +11,22 @@ import hashlib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, field_serializer
+from pydantic import BaseModel, ConfigDict, SerializerFunctionWrapHandler, field_serializer
 
 from pipeline.engine.cache import Pipeline, Stage
-from pipeline.subject import BodySpec, FramesSpec, RenderParams, ResynthSpec, ShardParams, Subject
+from pipeline.params import (
+    BodySpec,
+    CutmapParams,
+    CutmapSource,
+    FramesSpec,
+    GarmentSpec,
+    GeometricParams,
+    RenderParams,
+    ResynthSpec,
+    SamParams,
+    ShardParams,
+)
+from pipeline.subject import Subject
 
 
 class _P(BaseModel):
@@ -30,10 +42,15 @@ class BodyStageParams(_P):
 
 class FramesStageParams(_P):
     source: Literal["demo", "resynth"]
-    garment: dict[str, Any]
+    garment: GarmentSpec | None  # None: a captured subject's frames are its files
     frames: FramesSpec
     resynth: ResynthSpec | None = None
     files_fingerprint: str | None = None  # ReSynth: the content of the frame files read (see `_frames_params`)
+
+    @field_serializer("garment", mode="wrap")
+    def _no_garment_is_empty(self, g: GarmentSpec | None, handler: SerializerFunctionWrapHandler) -> Any:
+        """No garment dumps as {}, as when this field was a dict: the ReSynth frames keys stay as they were."""
+        return {} if g is None else handler(g)
 
 
 # Versions of the ReSynth readers (pipeline.sources.resynth), one per stage: bump one when its stage writes other bytes
@@ -55,8 +72,8 @@ class ResynthFramesStageParams(FramesStageParams):
 
 class SegmentStageParams(_P):
     backend: Literal["geometric", "sam"]
-    geometric: dict[str, Any]
-    sam: dict[str, Any] | None = None
+    geometric: GeometricParams
+    sam: SamParams | None = None
     sam_encoder_sha256: str | None = None
     sam_decoder_sha256: str | None = None
     sam_encoder: str | None = None  # where the stage reads the files: not part of the key (their sha256 is)
@@ -134,8 +151,7 @@ def segment_params(s: Subject) -> SegmentStageParams:
     seg = s.stages.segment
     has_sam = seg.sam_encoder is not None and seg.sam_decoder is not None
     backend = seg.backend if seg.backend != "auto" else ("sam" if has_sam else "geometric")
-    models = s.stage_models()
-    geometric = models["stages.segment.geometric"].model_dump(mode="json")
+    geometric = seg.geometric
     if backend == "geometric":
         return SegmentStageParams(backend="geometric", geometric=geometric)
     if not has_sam:
@@ -146,7 +162,7 @@ def segment_params(s: Subject) -> SegmentStageParams:
     return SegmentStageParams(
         backend="sam",
         geometric=geometric,
-        sam=models["stages.segment.sam"].model_dump(mode="json"),
+        sam=seg.sam,
         sam_encoder=str(seg.sam_encoder),
         sam_decoder=str(seg.sam_decoder),
         sam_encoder_sha256=_file_sha(seg.sam_encoder),
@@ -184,7 +200,7 @@ def _body_params(s: Subject) -> BodyStageParams:
 
 def _frames_params(s: Subject) -> FramesStageParams:
     if s.source == "demo":
-        return FramesStageParams(source="demo", garment=s.garment_spec().model_dump(mode="json"), frames=s.frames)
+        return FramesStageParams(source="demo", garment=s.garment_spec(), frames=s.frames)
     assert s.resynth is not None
     from pipeline.sources.resynth.frames import list_resynth_frames
 
@@ -195,7 +211,7 @@ def _frames_params(s: Subject) -> FramesStageParams:
         h.update(f"{ref.path.relative_to(s.resynth.root).as_posix()}|{_file_sha(ref.path)}\n".encode())
     _save_hash_memo()
     return ResynthFramesStageParams(
-        source="resynth", garment={}, frames=s.frames, resynth=s.resynth, files_fingerprint=h.hexdigest()
+        source="resynth", garment=None, frames=s.frames, resynth=s.resynth, files_fingerprint=h.hexdigest()
     )
 
 
@@ -204,11 +220,11 @@ def _render_params(s: Subject) -> RenderParams:
 
 
 class CutmapStageParams(_P):
-    cutmap: dict[str, Any]
+    cutmap: CutmapParams
 
 
 class ResynthCutmapStageParams(CutmapStageParams):
-    source: Literal["ours", "official"]  # which cut map the artifact holds (stages.cutmap.source, resolved)
+    source: CutmapSource  # which cut map the artifact holds (stages.cutmap.source, resolved)
     cut_map_sha256: str | None = None  # FreeCloth's cut_map.pkl, read by this stage (trains, or scores ours)
     reader: str = RESYNTH_CUTMAP_READER
 
@@ -217,7 +233,7 @@ class CutmapChoice(BaseModel):
     """How a ReSynth subject's cut map source was chosen. source: 'ours' | 'official'; why: one line for the user;
     cut_map: FreeCloth's cut_map.pkl when found (named in resynth.cut_map or beside the subject folders)."""
 
-    source: Literal["ours", "official"]
+    source: CutmapSource
     why: str
     cut_map: Path | None
 
@@ -241,13 +257,13 @@ def resynth_cutmap_choice(s: Subject) -> CutmapChoice:
     return CutmapChoice(source="ours", why=f"default: no cut_map.pkl found (searched: {searched})", cut_map=None)
 
 
-def resynth_cutmap_source(s: Subject) -> Literal["ours", "official"]:
+def resynth_cutmap_source(s: Subject) -> CutmapSource:
     """`resynth_cutmap_choice`'s source."""
     return resynth_cutmap_choice(s).source
 
 
 def _cutmap_params(s: Subject) -> CutmapStageParams:
-    cutmap = s.stage_models()["stages.cutmap"].model_dump(mode="json")
+    cutmap = s.stages.cutmap.params()
     if s.source != "resynth":
         return CutmapStageParams(cutmap=cutmap)
     c = resynth_cutmap_choice(s)
@@ -275,9 +291,8 @@ def body_normals_kind(s: Subject) -> Literal["face", "vertex"]:
 
 
 def _shard_params(s: Subject) -> ShardParams:
-    garment = s.garment.get("type")
     cls = FaceNormalShardStageParams if body_normals_kind(s) == "face" else ShardStageParams
-    return cls(**s.stages.shards.model_dump(), garment=None if garment is None else str(garment))
+    return cls(**s.stages.shards.model_dump(), garment=s.garment_type())
 
 
 STAGES = (

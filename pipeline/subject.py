@@ -13,140 +13,25 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    SerializerFunctionWrapHandler,
-    ValidationError,
-    field_validator,
-    model_serializer,
-    model_validator,
-)
+from pydantic import Field, ValidationError, model_validator
 
 from pipeline.engine.io import DuplicateKeyError, load_yaml
 from pipeline.errors import FreeclothError, ManifestError, validation_msg
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Phenotype(Strict):
-    gender: float = Field(0.5, ge=0, le=1)
-    age: float = Field(0.5, ge=0, le=1)
-    muscle: float = Field(0.5, ge=0, le=1)
-    weight: float = Field(0.5, ge=0, le=1)
-    height: float = Field(0.5, ge=0, le=1)
-    proportions: float = Field(0.5, ge=0, le=1)
-
-
-class BodySpec(Strict):
-    model: Literal["anny", "smplx"] = "anny"
-    phenotype: Phenotype = Phenotype()
-    model_path: Path | None = None  # SMPL-X model files (user-supplied)
-    uv_resolution: int = Field(256, ge=32, le=1024)
-    # Body-point normals (pipeline.body.points.point_normals): 'face' = FreeCloth's (v1 - v0) x (v2 - v1),
-    # 'vertex' = ours (interpolated vertex normals). Unset: 'vertex' for demo subjects, 'face' for ReSynth.
-    normals: Literal["vertex", "face"] | None = None
-
-    @model_serializer(mode="wrap")
-    def _omit_unset_normals(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """Unset normals are left out of dumps, so the body keys of manifests without `normals` stay as they were."""
-        data = handler(self)
-        if self.normals is None:
-            data.pop("normals", None)
-        return data
-
-
-SEED_MAX = 2**32 - 1  # numpy's SeedSequence takes no negative seed; one range for every seed freecloth reads
-
-
-class SequenceSpec(Strict):
-    name: str = Field(min_length=1)
-    kind: Literal["walk", "random", "rest"]
-    frames: int = Field(ge=1, le=10000)
-    seed: int = Field(0, ge=0, le=SEED_MAX)
-    split: Literal["train", "test"]
-
-
-class ScanSpec(Strict):
-    """How the demo source makes a frame's scan. `exact`: the outer surface of the separate meshes (body, top, loose
-    garment), labels per face. `fused`: capture-like (``pipeline.sources.demo.capture``): the surfaces a virtual
-    multi-view rig sees, with noise along the normals, welded by screened Poisson into one surface."""
-
-    mode: Literal["exact", "fused"] = "exact"
-    noise: float = Field(0.001, ge=0.0, le=0.01)  # m, Gaussian along the normal
-    capture_points: int = Field(200_000, ge=10_000, le=2_000_000)  # samples drawn before the visibility test
-    poisson_depth: int = Field(8, ge=6, le=11)  # 8: ~8 mm cells on a 2 m subject, as the ReSynth path
-    cameras_per_ring: int = Field(8, ge=3, le=64)
-    min_cos: float = Field(0.15, ge=0.0, le=0.95)  # grazing views drop out below this cosine
-
-
-class FramesSpec(Strict):
-    sequences: list[SequenceSpec] = Field(default_factory=list)  # demo only; ReSynth frames come from its folders
-    scan_points: int = Field(40000, ge=1000, le=1_000_000)
-    seed: int = Field(0, ge=0, le=SEED_MAX)
-    scan: ScanSpec = ScanSpec()
-
-    @model_serializer(mode="wrap")
-    def _omit_default_scan(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """The default scan is left out of dumps, so the frames keys of manifests without `scan` stay as they were."""
-        data = handler(self)
-        if self.scan == ScanSpec():
-            data.pop("scan", None)
-        return data
-
-    @field_validator("sequences")
-    @classmethod
-    def _unique_names(cls, v: list[SequenceSpec]) -> list[SequenceSpec]:
-        names = [s.name for s in v]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ValueError(f"duplicate sequence name(s): {', '.join(sorted(dup))}")
-        return v
-
-
-class RenderParams(Strict):
-    resolution: int = Field(1024, ge=64, le=4096)
-    margin: float = Field(0.05, ge=0, le=0.5)
-
-
-class SegmentParams(Strict):
-    backend: Literal["auto", "geometric", "sam"] = "auto"
-    sam_encoder: Path | None = None
-    sam_decoder: Path | None = None
-    geometric: dict[str, Any] = Field(default_factory=dict)  # pipeline.stages.segment.GeometricParams overrides
-    sam: dict[str, Any] = Field(default_factory=dict)  # pipeline.stages.segment.SamParams overrides
-
-
-class ShardParams(Strict):
-    frames_per_shard: int = Field(32, ge=1, le=1000)
-    leg_samples: int = Field(2048, ge=16, le=65536)
-
-
-class StageParams(Strict):
-    render: RenderParams = RenderParams()
-    segment: SegmentParams = SegmentParams()
-    cutmap: dict[str, Any] = Field(default_factory=dict)  # pipeline.stages.cutmap.CutmapParams overrides
-    shards: ShardParams = ShardParams()
-
-
-class ResynthSpec(Strict):
-    """A ReSynth subject's files in POP's or FreeCloth's layout (``pipeline.sources.resynth.layout``)."""
-
-    root: Path  # <root>/<subject>/{train,test}/*.npz (FreeCloth) or <root>/packed/<subject>/... (POP)
-    subject: str
-    uv_assets: Path  # POP's assets/ (uv_masks/, bary_coords_uv_map/, smplx_faces.npy) or FreeCloth's (flat)
-    cut_map: Path | None = None  # FreeCloth's cut_map.pkl; unset: <root>/cut_map.pkl (beside the subjects) if there
-    # The canonical body: 'subject' = minimal_body_shape/<subject>.obj (required), 'template' = SMPL-X v_template.
-    canonical: Literal["subject", "template"] = "subject"
-    # Part labels (pipeline.body.smplx.smplx_vertex_parts): 'skirt' = SkiRT's merge of joints > 21 (official),
-    # 'dominant' = ours (argmax over all 55 joints).
-    part_rule: Literal["skirt", "dominant"] = "skirt"
-    # Unclothed and leg parts: 'official' = FreeCloth's assets/smplx_face_part.json when it is there, 'skinning' =
-    # part_rule everywhere.
-    face_parts: Literal["official", "skinning"] = "official"
+from pipeline.params import (
+    BodySpec,
+    CutmapParams,
+    CutmapSource,
+    FramesSpec,
+    GarmentSpec,
+    GarmentTag,
+    GeometricParams,
+    ResynthSpec,
+    SamParams,
+    SegmentParams,
+    StageParams,
+    Strict,
+    garment_from_manifest,
+)
 
 
 class Subject(Strict):
@@ -154,10 +39,20 @@ class Subject(Strict):
     description: str = ""
     source: Literal["demo", "resynth"] = "demo"
     body: BodySpec = BodySpec()
-    garment: dict[str, Any] = Field(default_factory=dict)
+    # demo: the preset of `garment.type` overridden by the rest (a GarmentSpec); ReSynth: its name only
+    garment: GarmentSpec | GarmentTag | None = None
     frames: FramesSpec
     stages: StageParams = StageParams()
     resynth: ResynthSpec | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _garment_model(cls, data: Any) -> Any:
+        """The garment section becomes its model here, as its presets need the source to read it."""
+        if isinstance(data, dict):
+            demo = data.get("source", "demo") == "demo"
+            data = {**data, "garment": garment_from_manifest(data.get("garment"), demo)}
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> Subject:
@@ -168,70 +63,36 @@ class Subject(Strict):
                 raise ValueError("body.model: ReSynth subjects need 'smplx' (and body.model_path)")
         elif not self.frames.sequences:
             raise ValueError("frames.sequences: at least one sequence is required for demo subjects")
-        if self.source == "demo":
-            g = self.garment_spec()  # validates the garment section
-            if g.mode == "simulated" and self.frames.scan.mode != "fused":
-                raise ValueError("frames.scan.mode: simulated garments are scanned capture-like: set it to 'fused'")
-        self.stage_models()  # validates the per-stage parameter sections
+        g = self.garment
+        if isinstance(g, GarmentSpec) and g.mode == "simulated" and self.frames.scan.mode != "fused":
+            raise ValueError("frames.scan.mode: simulated garments are scanned capture-like: set it to 'fused'")
+        if self.stages.cutmap.source == "official" and self.source != "resynth":
+            raise ValueError("stages.cutmap.source: 'official' needs a ReSynth subject with FreeCloth's cut_map.pkl")
         return self
 
-    def stage_models(self) -> dict[str, BaseModel]:
-        """The stage-module parameter models built from the manifest's dict sections (validated there, lazily
-        imported so that loading a manifest stays cheap)."""
-        from pipeline.stages.cutmap import CutmapParams
-        from pipeline.stages.segment import GeometricParams, SamParams
+    def stage_models(self) -> dict[str, CutmapParams | GeometricParams | SamParams]:
+        """The stage-module parameter models of the manifest's sections."""
+        seg = self.stages.segment
+        return {
+            "stages.cutmap": self.stages.cutmap.params(),
+            "stages.segment.geometric": seg.geometric,
+            "stages.segment.sam": seg.sam,
+        }
 
-        self.cutmap_source()  # validates stages.cutmap.source
-        cutmap = {k: v for k, v in self.stages.cutmap.items() if k != "source"}
-        out: dict[str, BaseModel] = {}
-        for name, cls, data in (
-            ("stages.cutmap", CutmapParams, cutmap),
-            ("stages.segment.geometric", GeometricParams, self.stages.segment.geometric),
-            ("stages.segment.sam", SamParams, self.stages.segment.sam),
-        ):
-            try:
-                out[name] = cls.model_validate(data)
-            except ValidationError as e:
-                err = e.errors()[0]
-                loc = ".".join(str(x) for x in err["loc"])
-                msg = validation_msg(err)
-                raise ValueError(f"{name}.{loc}: {msg}") from None
-        return out
-
-    def cutmap_source(self) -> Literal["ours", "official"] | None:
+    def cutmap_source(self) -> CutmapSource | None:
         """``stages.cutmap.source`` as written: 'ours' (our cut map trains), 'official' (FreeCloth's cut_map.pkl
         trains; ReSynth only) or None (unset: official when the cut map file is there, else ours)."""
-        v = self.stages.cutmap.get("source")
-        if v is None:
-            return None
-        if v not in ("ours", "official"):
-            raise ValueError(f"stages.cutmap.source: must be 'ours' or 'official', got {v!r}")
-        if v == "official" and self.source != "resynth":
-            raise ValueError("stages.cutmap.source: 'official' needs a ReSynth subject with FreeCloth's cut_map.pkl")
-        return v
+        return self.stages.cutmap.source
 
-    def garment_spec(self) -> Any:
-        """The validated ``pipeline.sources.demo.garments.GarmentSpec`` (preset of ``garment.type`` overridden by the
-        rest)."""
-        from pipeline.sources.demo.garments import GarmentSpec
+    def garment_spec(self) -> GarmentSpec:
+        """The demo garment (``garment.type``'s preset overridden by the rest); ValueError for a captured subject."""
+        if not isinstance(self.garment, GarmentSpec):
+            raise ValueError(f"{self.id}: garment: only demo subjects have a garment spec")
+        return self.garment
 
-        g = dict(self.garment)
-        kind = g.pop("type", None)
-        if kind is None:
-            raise ValueError("garment.type: required for demo subjects")
-        if not isinstance(kind, str):
-            raise ValueError(f"garment.type: expected a preset name, got {type(kind).__name__}")
-        try:
-            base = GarmentSpec.preset(kind).model_dump()
-        except ValueError as e:
-            raise ValueError(f"garment.type: {e}") from None
-        base.update(g)
-        try:
-            return GarmentSpec.model_validate(base)
-        except ValidationError as e:
-            err = e.errors()[0]
-            msg = validation_msg(err)
-            raise ValueError(f"garment.{'.'.join(str(x) for x in err['loc'])}: {msg}") from None
+    def garment_type(self) -> str | None:
+        """``garment.type`` as written (ReSynth: optional; it sizes the generator)."""
+        return None if self.garment is None else self.garment.type
 
     def splits(self) -> dict[str, int]:
         out = {"train": 0, "test": 0}

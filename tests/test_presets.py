@@ -157,7 +157,7 @@ def test_the_model_is_sized_by_the_shards_garment(
 
 def test_demo_shards_record_the_garment(demo_pipeline: dict) -> None:
     shards = Path(demo_pipeline["results"]["shards"].artifact.path)
-    assert garment_of(shards) == demo_pipeline["subject"].garment["type"]
+    assert garment_of(shards) == demo_pipeline["subject"].garment_type()
 
 
 def test_preset_table_reads_the_presets() -> None:

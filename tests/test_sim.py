@@ -10,10 +10,10 @@ import pytest
 from pipeline.body.anny import AnnyBody, default_cache_dir
 from pipeline.body.arrays import build_body_arrays
 from pipeline.errors import FreeclothError
+from pipeline.params import SimChecks, SimSpec
 from pipeline.sources.demo.cloth_checks import check_quality, cloth_quality, edge_crossings, mesh_edges
 from pipeline.sources.demo.garments import GarmentSpec, garment_rig
 from pipeline.sources.demo.poses import walk_cycle
-from pipeline.sources.demo.simspec import SimChecks, SimSpec
 from pipeline.sources.demo.simulate import (
     ClothSim,
     closed_garment,

@@ -7,7 +7,6 @@ kept exactly) and, everywhere else, the part of each vertex's dominant skinning 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
@@ -15,26 +14,8 @@ import numpy as np
 from pipeline.body.geometry import ortho_camera, ray_cast
 from pipeline.body.points import rasterize_uv
 from pipeline.engine.io import save_png
+from pipeline.labels import LEG_PARTS, UNCLOTHED_PARTS, Part  # noqa: F401 (the codes live in pipeline.labels)
 
-
-class Part(IntEnum):
-    TORSO = 0
-    HEAD = 1
-    HAND_L = 2
-    HAND_R = 3
-    FOOT_L = 4
-    FOOT_R = 5
-    UPPERLEG_L = 6
-    UPPERLEG_R = 7
-    LOWERLEG_L = 8
-    LOWERLEG_R = 9
-    ARM_L = 10
-    ARM_R = 11
-
-
-UNCLOTHED_PARTS: frozenset[Part] = frozenset({Part.HEAD, Part.HAND_L, Part.HAND_R, Part.FOOT_L, Part.FOOT_R})
-# The generator's condition parts, in the order of its part encoder.
-LEG_PARTS: tuple[Part, ...] = (Part.UPPERLEG_L, Part.UPPERLEG_R, Part.LOWERLEG_L, Part.LOWERLEG_R)
 NO_SEGMENT = 255  # face-segment code of faces the shipped segmentation leaves to the skinning ("body")
 
 PART_COLORS: np.ndarray = np.array(

@@ -19,6 +19,7 @@ import errno
 import fcntl
 import functools
 import importlib
+import json
 import os
 import platform
 import shutil
@@ -190,7 +191,12 @@ class Cache:
                 fcntl.flock(b.fileno(), fcntl.LOCK_UN)
 
     def set_ref(self, subject: str, stage: str, key: str) -> None:
-        write_json(self.root / "refs" / subject / f"{stage}.json", {"stage": stage, "key": key})
+        p = self.root / "refs" / subject / f"{stage}.json"
+        ref = {"stage": stage, "key": key}
+        with contextlib.suppress(OSError, ValueError):
+            if json.loads(p.read_text()) == ref:  # a warm run writes nothing (its fsyncs were a tenth of its time)
+                return
+        write_json(p, ref)
 
     def drop_ref(self, subject: str, stage: str) -> None:
         (self.root / "refs" / subject / f"{stage}.json").unlink(missing_ok=True)

@@ -10,18 +10,23 @@ import hashlib
 import io
 import json
 import os
+import sys
 import tempfile
 import tokenize
 import zipfile
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import yaml
 
 from pipeline.errors import ArtifactError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# numpy is imported by the functions that handle arrays only: the warm path (manifests, keys, JSON) never needs it.
 
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 _UMASK = os.umask(0)
@@ -69,9 +74,10 @@ def canonical_json(obj: Any) -> str:
 
 
 def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
+    np = sys.modules.get("numpy")  # an array or numpy scalar means numpy is loaded already
+    if np is not None and isinstance(o, np.generic):
         return o.item()
-    if isinstance(o, np.ndarray):
+    if np is not None and isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, Path):
         return str(o)
@@ -101,6 +107,8 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
 
 def npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool = True) -> bytes:
     """Serialise arrays as an .npz whose bytes depend only on the arrays (fixed member timestamps)."""
+    import numpy as np
+
     buf = io.BytesIO()
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     # level 1: float data barely compresses further at higher levels, which cost ~2x the time
@@ -139,6 +147,8 @@ NPY_ERRORS = (
 
 def load_npz(path: Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
     """Load an .npz fully into memory, checking that `keys` are present; errors name the file and the key."""
+    import numpy as np
+
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -155,6 +165,7 @@ def load_npz(path: Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
 def png_bytes(image: np.ndarray) -> bytes:
     """Encode an (H, W) or (H, W, 3|4) uint8 RGB(A) image as PNG (deterministic: no time chunk)."""
     import cv2
+    import numpy as np
 
     img = np.asarray(image)
     if img.dtype != np.uint8:
@@ -177,6 +188,7 @@ def save_png(path: Path, image: np.ndarray) -> None:
 def load_png(path: Path) -> np.ndarray:
     """Read a PNG as RGB(A) uint8."""
     import cv2
+    import numpy as np
 
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:

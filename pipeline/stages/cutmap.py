@@ -21,50 +21,18 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.spatial import cKDTree
 
 from pipeline.body.geometry import OrthoCamera, barycentric_interpolate, normalize, vertex_normals
-from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part
+from pipeline.body.parts import UNCLOTHED_PARTS
 from pipeline.engine.cache import StageContext
 from pipeline.engine.io import save_npz, save_png
 from pipeline.errors import FreeclothError
+from pipeline.labels import DEFORMED, GENERATED, LABEL_NAMES, NO_LABEL, UNCLOTHED
+from pipeline.params import CutmapParams
 
-UNCLOTHED, DEFORMED, GENERATED = 0, 1, 2
-LABEL_NAMES = ("unclothed", "deformed", "generated")
-NO_POINT = 255  # UV label image value of pixels without a body point
+NO_POINT = NO_LABEL  # UV label image value of pixels without a body point
 LABEL_COLORS = np.array([[240, 200, 40], [60, 110, 220], [70, 180, 80]], dtype=np.uint8)  # paper: yellow/blue/green
-DEFAULT_LOOSE_PARTS: tuple[int, ...] = (int(Part.TORSO), *(int(p) for p in LEG_PARTS))
-
-
-class CutmapParams(BaseModel):
-    """Parameters of `compute_cutmap` (metres)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    skin_distance: float = Field(
-        0.003, gt=0.0, le=0.05, description="a body point is skin when the scan meets its normal this close"
-    )
-    hull_tolerance: float = Field(0.01, ge=0.0, le=0.1, description="depth slack of the visual-hull test")
-    nn_max_distance: float = Field(0.25, gt=0.0, description="ignore rendered points farther than this (NN test)")
-    closing_radius: float = Field(0.02, ge=0.0, le=0.2, description="radius of the closing over body points")
-    vote_radius: float = Field(0.015, ge=0.0, le=0.2, description="radius of the final majority vote")
-    closing: bool = True
-    loose_parts: tuple[int, ...] = DEFAULT_LOOSE_PARTS
-
-    @field_validator("loose_parts")
-    @classmethod
-    def _known_parts(cls, v: tuple[int, ...]) -> tuple[int, ...]:
-        """An unknown code or an empty list would silently leave the generated region empty."""
-        known = sorted(int(p) for p in Part)
-        if not v:
-            raise ValueError("empty: no part could be generated (the generated region would be empty)")
-        bad = sorted({p for p in v if p not in known})
-        if bad:
-            raise ValueError(f"unknown part code(s) {bad} (body parts are {known[0]}-{known[-1]})")
-        if len(set(v)) != len(v):
-            raise ValueError("a part is listed twice")
-        return v
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -349,7 +317,7 @@ def cutmap_arrays(result: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def run_cutmap(ctx: StageContext) -> dict[str, Any]:
     from pipeline.stages.body import load_body
-    from pipeline.stages.cutmap import CutmapParams, compute_cutmap, cutmap_accuracy, cutmap_arrays
+    from pipeline.stages.cutmap import compute_cutmap, cutmap_accuracy, cutmap_arrays
     from pipeline.stages.cutmap_viz import cutmap_viz
     from pipeline.stages.frames import frames_index
     from pipeline.stages.render import canonical_frame, load_views
@@ -359,7 +327,7 @@ def run_cutmap(ctx: StageContext) -> dict[str, Any]:
     fid, frame = canonical_frame(ctx.inputs["frames"])
     views = load_views(ctx.inputs["render"])
     masks = load_masks(ctx.inputs["segment"])
-    result = compute_cutmap(views, masks, frame, body, CutmapParams.model_validate(ctx.params.cutmap))
+    result = compute_cutmap(views, masks, frame, body, ctx.params.cutmap)
     ours = result["labels"]
     gt = frame["bp_gt_label"]
     source = getattr(ctx.params, "source", None)  # ReSynth: 'ours' | 'official' (stages.cutmap.source); demo: None

@@ -59,7 +59,6 @@ def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, bytes, float, dic
 
 
 def run_frames(ctx: StageContext) -> dict[str, Any]:
-    from pipeline.sources.demo.garments import GarmentSpec
     from pipeline.sources.demo.poses import canonical_distance, sequence_poses
     from pipeline.stages.body import body_model_for, load_body
 
@@ -68,7 +67,7 @@ def run_frames(ctx: StageContext) -> dict[str, Any]:
         return _run_frames_resynth(ctx)
     body = load_body(ctx.inputs["body"])
     model = body_model_for(ctx.subject, ctx.cache.root)
-    garment = GarmentSpec.model_validate(p.garment)
+    garment = p.garment
     records, jobs = [], []
     fid = 0
     for seq in p.frames.sequences:

@@ -17,13 +17,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.engine.cache import Artifact, StageContext
 from pipeline.engine.io import load_npz, save_npz, save_png
 from pipeline.errors import FreeclothError
+from pipeline.params import GeometricParams, SamParams
 from pipeline.stages.segment_geometric import (
-    GeometricParams,
     GeometricSegmenter,
     ViewEvidence,
     ellipse_kernel,
@@ -65,19 +64,6 @@ class Segmenter(Protocol):
         """views: `pipeline.stages.render.render_views` output; frame: posed_vertices (V, 3), scan_vertices, scan_faces;
         body: the body artifact (faces). Returns {view: (H, W) bool loose-garment mask}."""
         ...
-
-
-class SamParams(BaseModel):
-    """Prompting of `SamSegmenter`."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    rounds: int = Field(2, ge=1, le=8)
-    n_pos: int = Field(3, ge=1, le=32)
-    n_neg: int = Field(4, ge=0, le=32)
-    seed: int = 0
-    negative_erode_frac: float = Field(0.006, ge=0.0, le=0.1, description="erosion of the negative regions")
-    min_prior_iou: float = Field(0.5, ge=0.0, le=1.0, description="below this IoU with the prior keep the prior")
 
 
 class SamSegmenter:
@@ -212,8 +198,6 @@ def run_segment(ctx: StageContext) -> dict[str, Any]:
     from pipeline.stages.body import load_body
     from pipeline.stages.render import canonical_frame, load_views
     from pipeline.stages.segment import (
-        GeometricParams,
-        SamParams,
         gt_loose_masks,
         make_segmenter,
         mask_iou,
@@ -228,8 +212,8 @@ def run_segment(ctx: StageContext) -> dict[str, Any]:
         p.backend,
         p.sam_encoder,
         p.sam_decoder,
-        GeometricParams.model_validate(p.geometric),
-        SamParams.model_validate(p.sam) if p.sam is not None else None,
+        p.geometric,
+        p.sam,
     )
     masks = seg.segment(views, frame, body)
     save_npz(ctx.out_dir / "masks.npz", **masks_to_arrays(masks))

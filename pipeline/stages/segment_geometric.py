@@ -28,66 +28,11 @@ from typing import Any
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 
 from pipeline.errors import FreeclothError
-
-
-class GeometricParams(BaseModel):
-    """Thresholds of `GeometricSegmenter` (metres; image sizes as fractions of the image side)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    skin_distance: float = Field(0.003, ge=0.0, le=0.05, description="scan-to-body distance of skin")
-    seed_distance: float = Field(0.02, gt=0.0, le=0.5, description="distance beyond which a pixel is surely loose")
-    grow_distance: float = Field(0.009, ge=0.0, le=0.5, description="growth bound when the scan is one surface")
-    min_seed_frac: float = Field(2e-4, ge=0.0, le=0.1, description="smallest seed blob, fraction of image pixels")
-    use_surfaces: bool = Field(True, description="use the scan's separate surfaces (connected components)")
-    surface_seed_frac: float = Field(0.2, ge=0.0, le=1.0, description="seed share that makes a surface loose")
-    surface_skin_frac: float = Field(0.2, ge=0.0, le=1.0, description="largest skin share of a loose surface")
-    surface_band: float = Field(0.08, ge=0.0, le=1.0, description="near-body part of a loose surface kept (m)")
-    open_frac: float = Field(0.002, ge=0.0, le=0.05, description="opening kernel of the seeds")
-    close_frac: float = Field(0.004, ge=0.0, le=0.05, description="closing kernel of the final mask")
-    adaptive: bool = Field(True, description="raise seed/grow thresholds above a detected near-body layer")
-    layer_share: float = Field(0.3, gt=0.0, le=1.0, description="share of cloth pixels that makes a layer")
-    layer_margin: float = Field(0.01, ge=0.0, le=0.1, description="seeds lie this far beyond a near-body layer")
-    distance_mode: str = Field(
-        "auto", pattern="^(auto|pixel|vertex)$", description="per pixel (exact), per scan vertex, or the cheaper"
-    )
-    welded_skin_frac: float = Field(
-        0.01, ge=0.0, le=1.0, description="a loose surface with more skin is welded to the body: one surface"
-    )
-    contact: bool = Field(True, description="one surface: add the cloth touching the body below the far parts' top")
-    contact_margin: float = Field(0.01, ge=0.0, le=0.2, description="above the top of the seeds, m (contact growth)")
-    contact_quantile: float = Field(0.995, gt=0.5, le=1.0, description="the seeds' top: this quantile of their z")
-    step_edge: bool = Field(True, description="one surface: place the garment's welded rim at half the step height")
-    step_window: float = Field(0.01, gt=0.0, le=0.2, description="width of the welded rim's step (m): a Poisson cell")
-    contact_holes: bool = Field(True, description="one surface: fill mask holes without an occlusion edge")
-    hole_step: float = Field(0.01, gt=0.0, le=0.5, description="depth jump of an occlusion edge (m)")
-
-    @model_serializer(mode="wrap")
-    def _omit_new_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """Parameters added after the first release are left out of dumps at their default, so the segment keys of
-        manifests that do not set them stay as they were."""
-        data = handler(self)
-        for name in _ADDED_GEOMETRIC:
-            if getattr(self, name) == type(self).model_fields[name].default:
-                data.pop(name, None)
-        return data
-
+from pipeline.params import GeometricParams
 
 LAYER_BAND = 0.0015  # m: the scan-to-body distances of a near-body layer lie within this of its mode
-
-_ADDED_GEOMETRIC = (
-    "welded_skin_frac",
-    "contact",
-    "contact_margin",
-    "contact_quantile",
-    "step_edge",
-    "step_window",
-    "contact_holes",
-    "hole_step",
-)
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.body.geometry import RayCaster, barycentric_interpolate, normalize, sample_surface
 
 # The frames' scan options live with the manifest models (pipeline.subject), re-exported here for the source.
-from pipeline.subject import ScanSpec
+from pipeline.params import ScanSpec
 
 __all__ = ["CaptureSamples", "ScanSpec", "Surface", "camera_rig", "capture_samples", "fused_scan"]
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import FreeclothError
-from pipeline.sources.demo.simspec import SimChecks
+from pipeline.params import SimChecks
 
 _kernel: Any = None
 

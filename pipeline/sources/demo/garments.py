@@ -27,16 +27,14 @@ clearance queries in ``pipeline.sources.demo.clearance``; this module re-exports
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 from scipy.ndimage import gaussian_filter1d
 
 from pipeline.body.parts import Part
+from pipeline.params import GarmentSpec, GarmentType
 from pipeline.sources.demo.clearance import CHECK_RADIUS, near_signed_distance, signed_distance_capped
 from pipeline.sources.demo.rig import GarmentRig, NearBodyTop, TopType, build_top, garment_rig, top_region
-from pipeline.sources.demo.simspec import SimSpec
 
 __all__ = [
     "CHECK_RADIUS",
@@ -55,71 +53,7 @@ __all__ = [
     "waist_ring",
 ]
 
-GarmentType = Literal["skirt", "dress", "longdress"]
-GarmentMode = Literal["procedural", "simulated"]
-
 N_DIRECTIONS = 96  # support-function directions per level (outer polygon: < 0.2 mm from the hull at r = 0.3 m)
-
-
-class GarmentSpec(BaseModel):
-    """A demo outfit: one loose garment plus a near-body top.
-
-    type: skirt | dress | longdress. length: hem depth below the waist as a fraction of the canonical waist-to-ankle
-    height. flare: A-line slope (extra radius per metre below any level the cloth hangs from; 0 = straight).
-    waist_height: the waist line between the crotch (0) and the natural waist (1). fold_count / fold_amplitude
-    (metres, reached towards the hem): radial folds. top: none | tank | tshirt | bodice. top_offset: distance of the
-    top from the skin (m). ease: gap between the body's hull and the loose garment at the waist and hips (m).
-    clearance: the minimum garment-body distance guaranteed (m). row_spacing (m), columns: grid resolution.
-    seed: fold phases and irregularity. mode: 'procedural' (a function of the current pose, built per frame) or
-    'simulated' (cloth simulated through the pose sequences: ``pipeline.sources.demo.simulate``, parameters `sim`).
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    type: GarmentType
-    length: float = Field(ge=0.1, le=1.0)
-    flare: float = Field(ge=0.0, le=2.0)
-    waist_height: float = Field(ge=0.0, le=1.3)
-    fold_count: int = Field(ge=0, le=48)
-    fold_amplitude: float = Field(ge=0.0, le=0.08)
-    top: TopType
-    top_offset: float = Field(0.008, ge=0.004, le=0.02)
-    ease: float = Field(0.016, ge=0.006, le=0.1)
-    clearance: float = Field(0.005, ge=0.001, le=0.05)
-    row_spacing: float = Field(0.012, ge=0.004, le=0.05)
-    columns: int = Field(128, ge=16, le=1024)
-    seed: int = 0
-    mode: GarmentMode = "procedural"
-    sim: SimSpec = SimSpec()
-
-    @model_serializer(mode="wrap")
-    def _omit_procedural(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """The default mode and simulation settings are left out of dumps, so the frames keys of procedural
-        manifests stay as they were."""
-        data = handler(self)
-        if self.mode == "procedural":
-            data.pop("mode", None)
-        if self.sim == SimSpec():
-            data.pop("sim", None)
-        return data
-
-    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        # Short A-line skirt with a fitted t-shirt: loose.
-        "skirt": dict(length=0.45, flare=0.15, waist_height=0.85, fold_count=9, fold_amplitude=0.010, top="tshirt"),
-        # Knee-length dress with a fitted bodice: looser.
-        "dress": dict(length=0.62, flare=0.28, waist_height=1.0, fold_count=11, fold_amplitude=0.018, top="bodice"),
-        # Ankle-length flowing dress: very loose.
-        "longdress": dict(
-            length=0.96, flare=0.42, waist_height=1.0, fold_count=13, fold_amplitude=0.028, top="bodice", columns=160
-        ),
-    }
-
-    @classmethod
-    def preset(cls, kind: str) -> GarmentSpec:
-        """The default spec of a garment type; ValueError naming the known types otherwise."""
-        if kind not in cls.PRESETS:
-            raise ValueError(f"unknown garment type {kind!r} (known: {', '.join(cls.PRESETS)})")
-        return cls(type=kind, **cls.PRESETS[kind])  # type: ignore[arg-type]
 
 
 # ----------------------------------------------------------------------------------------------------------------

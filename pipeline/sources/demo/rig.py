@@ -9,17 +9,17 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.body.geometry import vertex_normals
 from pipeline.body.parts import Part
+from pipeline.params import TopType
 
 if TYPE_CHECKING:
-    from pipeline.sources.demo.garments import GarmentSpec
+    from pipeline.params import GarmentSpec
 
-TopType = Literal["none", "tank", "tshirt", "bodice"]
 
 # ----------------------------------------------------------------------------------------------------------------
 # Per-body data (canonical landmarks, slice topology, top regions)

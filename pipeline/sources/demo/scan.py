@@ -20,6 +20,7 @@ import numpy as np
 
 from pipeline.body.geometry import barycentric_interpolate, ortho_camera, ray_cast, sample_surface
 from pipeline.body.parts import UNCLOTHED_PARTS
+from pipeline.params import ScanSpec
 from pipeline.sources.demo.garments import (
     CHECK_RADIUS,
     GarmentRig,
@@ -31,7 +32,6 @@ from pipeline.sources.demo.garments import (
     garment_rig,
     near_signed_distance,
 )
-from pipeline.subject import ScanSpec
 
 LABEL_SKIN, LABEL_NEAR, LABEL_LOOSE = 0, 1, 2
 GT_UNCLOTHED, GT_DEFORMED, GT_GENERATED = 0, 1, 2

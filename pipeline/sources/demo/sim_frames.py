@@ -11,6 +11,7 @@ import numpy as np
 
 from pipeline.body.geometry import barycentric_interpolate
 from pipeline.body.parts import UNCLOTHED_PARTS
+from pipeline.params import ScanSpec
 from pipeline.sources.demo.capture import Surface, fused_scan
 from pipeline.sources.demo.clearance import CHECK_RADIUS, near_signed_distance
 from pipeline.sources.demo.garments import GarmentSpec
@@ -26,7 +27,6 @@ from pipeline.sources.demo.scan import (
     LABEL_SKIN,
 )
 from pipeline.sources.demo.simulate import closed_garment
-from pipeline.subject import ScanSpec
 
 SIM_FRAME_KEYS: tuple[str, ...] = (*FRAME_KEYS, "garment_vertices")
 

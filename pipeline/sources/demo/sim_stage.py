@@ -106,7 +106,7 @@ def _checkpoint_dir(ctx: Any) -> Path:
     """``<cache>/sim-checkpoints/<key>``: the key covers what the simulation depends on (not the quality bounds, so a
     run that failed its checks resumes after the bounds are changed)."""
     p = ctx.params
-    garment = dict(p.garment)
+    garment = p.garment.model_dump(mode="json")  # the dump the key was made of when this field was a dict
     if "sim" in garment:
         garment["sim"] = {k: v for k, v in garment["sim"].items() if k != "checks"}
     key = hashlib.sha256(

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import FreeclothError
-from pipeline.sources.demo.simspec import SimSpec
+from pipeline.params import SimSpec
 
 if TYPE_CHECKING:
     from pipeline.sources.demo.garments import GarmentRig, GarmentSpec
