@@ -25,12 +25,13 @@ from pipeline.body.anny import default_cache_dir
 from pipeline.body.arrays import build_body_arrays
 from pipeline.body.model import load_body_model
 from pipeline.engine.io import save_png
+from pipeline.params import ScanSpec
 from pipeline.sources.demo.scan import build_frame
 from pipeline.stages.cutmap import CutmapParams, compute_cutmap, cutmap_accuracy
 from pipeline.stages.cutmap_viz import cutmap_viz
 from pipeline.stages.render import render_views
 from pipeline.stages.segment import GeometricParams, GeometricSegmenter, gt_loose_masks, mask_iou
-from pipeline.subject import ScanSpec, find_subject
+from pipeline.subject import find_subject
 
 GOAL_GENERATED, GOAL_DEFORMED = 0.95, 0.90  # issue 12, on fused scans with one set of default parameters
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from pipeline.body.anny import AnnyBody, default_cache_dir
 from pipeline.body.arrays import build_body_arrays
+from pipeline.params import ScanSpec
 from pipeline.sources.demo.cloth_checks import cloth_quality, mesh_edges
 from pipeline.sources.demo.garments import GarmentSpec, garment_rig
 from pipeline.sources.demo.poses import walk_cycle
@@ -40,7 +41,7 @@ from pipeline.sources.demo.simulate import (
 from pipeline.stages.cutmap import compute_cutmap, cutmap_accuracy
 from pipeline.stages.render import render_views
 from pipeline.stages.segment import GeometricSegmenter, gt_loose_masks, mask_iou
-from pipeline.subject import ScanSpec, find_subject
+from pipeline.subject import find_subject
 
 
 def _pose_fn(model: AnnyBody):

@@ -71,8 +71,8 @@ class RichReporter:
 
 def open_cache(root: Path) -> Any:
     """The artifact cache at `root`, with user files' hashes remembered across commands (keys stay content)."""
-    from pipeline.dag import use_hash_memo
     from pipeline.engine.cache import Cache
+    from pipeline.engine.filehash import use_hash_memo
 
     use_hash_memo(root)
     return Cache(root)

@@ -40,6 +40,7 @@ from pipeline.engine.io import atomic_write_text, fsync_dir
 from pipeline.engine.owned import dead_writer, foreign, names_line, tree
 from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import ArtifactError, FreeclothError, interrupt_note
+from pipeline.sources.registry import source_of
 
 CHECKSUMS = "SHA256SUMS"
 MARKER = ".freecloth-export.json"  # what wrote the folder and every file it wrote (size, sha256): see _owned_export
@@ -191,7 +192,7 @@ def _hf_configs(root: Path, splits: list[str]) -> list[dict[str, Any]]:
 
 
 def _licence(subject: Any) -> tuple[str, str]:
-    if subject.source == "demo":
+    if not source_of(subject).user_files:  # generated here from shipped models: ours to license
         return "apache-2.0", (
             "- Body: the anny body model (Python package `anny`, NAVER Corp.) — code Apache-2.0, its mesh and "
             "shape assets adapted from MakeHuman/MPFB2 under CC0-1.0.\n"
@@ -237,7 +238,7 @@ def dataset_card(subject: Any, arts: dict[str, Artifact], root: Path) -> str:
     out = ["---\n" + yaml.safe_dump(header, sort_keys=False) + "---\n"]
     out.append(f"# {subject.id}: clothed-human point data for FreeCloth\n\n")
     what = subject.description or subject.id
-    garment = (subject.garment_type() or "scan") if subject.source == "demo" else "ReSynth scan"
+    garment = (subject.garment_type() or "scan") if source_of(subject).garment == "spec" else "ReSynth scan"
     out.append(
         f"{what}. Source: {subject.source}; body model: {subject.body.model}; garment: {garment}. Made by the "
         "preprocessing DAG of freecloth (training data for the FreeCloth model, arXiv:2411.19942) from the manifest "

@@ -8,6 +8,7 @@ import json
 from typing import Any
 
 from pipeline.errors import FreeclothError
+from pipeline.sources.registry import resolve, source_of
 from pipeline.subject import Subject, find_subject
 
 STATUS_STYLE = {"ok": "green", "warn": "yellow", "error": "red"}
@@ -47,12 +48,12 @@ class _Bar:
 
 def check_command(subject_id: str, json_out: bool, console: Any, quiet: bool = False) -> int:
     """Print the check report of SUBJECT_ID (table, or JSON with --json); return 1 when anything is an error."""
-    from pipeline.sources.resynth.check import CheckReport, check_resynth
+    from pipeline.sources.resynth.check import CheckReport
 
     subject = find_subject(subject_id)  # a bad manifest is a one-line ManifestError (exit 1)
-    if subject.source == "resynth":
+    if source_of(subject).check is not None:
         with _Bar(quiet) as bar:
-            rep = check_resynth(subject, bar)
+            rep = resolve(source_of(subject).check)(subject, bar)
     else:
         rep = CheckReport(subject.id)
         rep.add("manifest", "ok", f"{subject.source} subject: generated here from the manifest, no user files")
@@ -82,7 +83,7 @@ def subject_counts(s: Subject) -> dict[str, Any]:
     """{frames, train, test} of a subject: from its sequences (demo), or the frame files that preprocessing reads
     (ReSynth: ``<subject folder>/{train,test}/<subject>*.npz``, listed, not read). A ReSynth folder that cannot be
     listed gives None counts and a 'problem' naming it."""
-    if s.source != "resynth" or s.resynth is None:
+    if source_of(s).sequences or s.resynth is None:
         split = s.splits()
         return {"frames": sum(q.frames for q in s.frames.sequences), **split}
     from pipeline.sources.resynth.frames import list_resynth_frames
@@ -106,7 +107,7 @@ def list_command(json_out: bool, console: Any) -> int:
         if isinstance(s, Exception):
             rows.append({"id": path.stem, "error": str(s)})
             continue
-        garment = (s.garment_type() or "-") if s.source == "demo" else "scan"
+        garment = (s.garment_type() or "-") if source_of(s).garment == "spec" else "scan"
         rows.append({"id": s.id, "source": s.source, "garment": garment, **subject_counts(s)})
     if json_out:
         print(json.dumps(rows, indent=2))

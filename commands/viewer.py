@@ -1,7 +1,7 @@
 """The browser side of `freecloth view`, on viser (its web client ships inside the wheel: nothing is fetched at run
-time): `Viewer` serves a `commands.view.ViewData` with a GUI (split, frame slider, play, layer toggles, colours, layout,
-point size); `export_html` records frames into one self-contained HTML file (viser's embedded playback: a time bar
-that plays the frames, and a scene-tree panel that toggles layers) that opens offline without a server.
+time): `Viewer` serves a `commands.view_data.ViewData` with a GUI (split, frame slider, play, layer toggles, colours,
+layout, point size); `export_html` records frames into one self-contained HTML file (viser's embedded playback: a
+time bar that plays the frames, and a scene-tree panel that toggles layers) that opens offline without a server.
 
 Frame changes are coalesced: GUI callbacks only record what is wanted and wake one render thread, which reads the
 newest request, updates the point clouds in place (points and colours in one atomic message group) and flushes, so
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from commands.view import (
+from commands.view_data import (
     COLOR_MODES,
     LAYER_TITLES,
     LAYOUTS,

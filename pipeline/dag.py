@@ -8,12 +8,12 @@ its own module and is imported only when the stage actually executes.
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, SerializerFunctionWrapHandler, field_serializer
 
 from pipeline.engine.cache import Pipeline, Stage
+from pipeline.engine.filehash import file_sha, save_hash_memo
 from pipeline.params import (
     BodySpec,
     CutmapParams,
@@ -26,6 +26,8 @@ from pipeline.params import (
     SamParams,
     ShardParams,
 )
+from pipeline.sources.registry import source_of
+from pipeline.sources.resynth.layout import resynth_cutmap_choice
 from pipeline.subject import Subject
 
 
@@ -34,14 +36,14 @@ class _P(BaseModel):
 
 
 class BodyStageParams(_P):
-    source: Literal["demo", "resynth"]
+    source: str  # pipeline.sources.registry
     body: BodySpec
     resynth: ResynthSpec | None = None
     files_sha256: dict[str, str] = {}  # user-supplied inputs enter the key by content
 
 
 class FramesStageParams(_P):
-    source: Literal["demo", "resynth"]
+    source: str
     garment: GarmentSpec | None  # None: a captured subject's frames are its files
     frames: FramesSpec
     resynth: ResynthSpec | None = None
@@ -88,64 +90,6 @@ class SegmentStageParams(_P):
         return None
 
 
-# Content hashes of user files, remembered per (path, device, inode, size, mtime, ctime): any write changes the
-# ctime, which no user tool can set back, so a remembered hash is the file's content hash; a bare `touch` only costs
-# a re-hash (the key, being content, stays). `use_hash_memo` keeps them across processes.
-_SHA_CACHE: dict[str, list[Any]] = {}
-_MEMO: dict[str, Any] = {"path": None, "dirty": False}
-HASH_MEMO_FILE = "file-hashes.json"
-
-
-def use_hash_memo(cache_root: Path) -> None:
-    """Remember file hashes in ``<cache_root>/file-hashes.json`` (outside artifacts/: no artifact, never gc'd), so a
-    ReSynth subject's thousands of frame files are hashed once, not at every plan."""
-    import json
-
-    path = Path(cache_root) / HASH_MEMO_FILE
-    if _MEMO["path"] == path:
-        return
-    _MEMO["path"] = path
-    try:
-        stored = json.loads(path.read_text())
-        _SHA_CACHE.update({k: v for k, v in stored.items() if isinstance(v, list) and len(v) == 6})
-    except (OSError, ValueError, AttributeError):  # absent or damaged: only a memo
-        pass
-
-
-def _save_hash_memo() -> None:
-    if _MEMO["path"] is None or not _MEMO["dirty"]:
-        return
-    from pipeline.engine.io import write_json
-
-    try:
-        write_json(_MEMO["path"], _SHA_CACHE)
-        _MEMO["dirty"] = False
-    except OSError:  # a read-only cache still plans; the hashes are recomputed next time
-        pass
-
-
-def _file_sha(p: Path) -> str:
-    """sha256 of a user-supplied input file's content (remembered, see `_SHA_CACHE`); a missing or unreadable file is
-    a one-line FreeclothError naming it (plan time, before any work)."""
-    try:
-        st = p.stat()
-        name = str(p.resolve())
-        ident = [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
-        known = _SHA_CACHE.get(name)
-        if known is None or known[:5] != ident:
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                while b := f.read(1 << 22):
-                    h.update(b)
-            _SHA_CACHE[name] = [*ident, h.hexdigest()]
-            _MEMO["dirty"] = True
-    except OSError as e:
-        from pipeline.errors import FreeclothError
-
-        raise FreeclothError(f"{p}: {(e.strerror or 'unreadable').lower()}") from None
-    return str(_SHA_CACHE[name][5])
-
-
 def segment_params(s: Subject) -> SegmentStageParams:
     """The SAM files enter the key by content (sha256), so moving them does not invalidate the cache."""
     seg = s.stages.segment
@@ -165,19 +109,19 @@ def segment_params(s: Subject) -> SegmentStageParams:
         sam=seg.sam,
         sam_encoder=str(seg.sam_encoder),
         sam_decoder=str(seg.sam_decoder),
-        sam_encoder_sha256=_file_sha(seg.sam_encoder),
-        sam_decoder_sha256=_file_sha(seg.sam_decoder),
+        sam_encoder_sha256=file_sha(seg.sam_encoder),
+        sam_decoder_sha256=file_sha(seg.sam_decoder),
     )
 
 
 def _body_params(s: Subject) -> BodyStageParams:
-    if s.source != "resynth" or s.resynth is None:
+    if not source_of(s).user_files or s.resynth is None:
         return BodyStageParams(source=s.source, body=s.body, resynth=s.resynth)
     from pipeline.sources.resynth.layout import find_uv_files, resolve_layout
 
     # The files actually read enter the key by content; a missing canonical body fails here, before any work.
     files = {
-        f"uv_assets/{k}": _file_sha(p)
+        f"uv_assets/{k}": file_sha(p)
         for k, p in find_uv_files(s.resynth.uv_assets, s.body.uv_resolution).files().items()
     }
     if s.resynth.face_parts == "official":
@@ -185,22 +129,22 @@ def _body_params(s: Subject) -> BodyStageParams:
 
         lists = face_part_file(s.resynth.uv_assets, s.body.uv_resolution)
         if lists is not None:
-            files["uv_assets/face_parts"] = _file_sha(lists)
+            files["uv_assets/face_parts"] = file_sha(lists)
     obj = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map).canonical_body(s.resynth.canonical)
     if obj is not None:
-        files["minimal_body_shape"] = _file_sha(obj)
+        files["minimal_body_shape"] = file_sha(obj)
     if s.body.model_path is not None:  # the one npz the body stage reads, not its neighbours
         from pipeline.body.smplx import smplx_model_file
 
         mf = smplx_model_file(s.body.model_path)
-        files[f"model/{mf.name}"] = _file_sha(mf)
-    _save_hash_memo()
+        files[f"model/{mf.name}"] = file_sha(mf)
+    save_hash_memo()
     return ResynthBodyStageParams(source=s.source, body=s.body, resynth=s.resynth, files_sha256=files)
 
 
 def _frames_params(s: Subject) -> FramesStageParams:
-    if s.source == "demo":
-        return FramesStageParams(source="demo", garment=s.garment_spec(), frames=s.frames)
+    if not source_of(s).user_files:
+        return FramesStageParams(source=s.source, garment=s.garment_spec(), frames=s.frames)
     assert s.resynth is not None
     from pipeline.sources.resynth.frames import list_resynth_frames
 
@@ -208,8 +152,8 @@ def _frames_params(s: Subject) -> FramesStageParams:
     # touched, copied or moved-with-the-root file keeps the key; the cut map is the cutmap stage's input
     h = hashlib.sha256()
     for ref in list_resynth_frames(s.resynth.root, s.resynth.subject):
-        h.update(f"{ref.path.relative_to(s.resynth.root).as_posix()}|{_file_sha(ref.path)}\n".encode())
-    _save_hash_memo()
+        h.update(f"{ref.path.relative_to(s.resynth.root).as_posix()}|{file_sha(ref.path)}\n".encode())
+    save_hash_memo()
     return ResynthFramesStageParams(
         source="resynth", garment=None, frames=s.frames, resynth=s.resynth, files_fingerprint=h.hexdigest()
     )
@@ -229,46 +173,13 @@ class ResynthCutmapStageParams(CutmapStageParams):
     reader: str = RESYNTH_CUTMAP_READER
 
 
-class CutmapChoice(BaseModel):
-    """How a ReSynth subject's cut map source was chosen. source: 'ours' | 'official'; why: one line for the user;
-    cut_map: FreeCloth's cut_map.pkl when found (named in resynth.cut_map or beside the subject folders)."""
-
-    source: CutmapSource
-    why: str
-    cut_map: Path | None
-
-
-def resynth_cutmap_choice(s: Subject) -> CutmapChoice:
-    """stages.cutmap.source of a ReSynth subject: as written, else 'official' when FreeCloth's cut_map.pkl is there
-    (what a FreeCloth user expects), else 'ours'. 'official' without the file is an error naming the paths searched."""
-    from pipeline.errors import ManifestError
-    from pipeline.sources.resynth.layout import resolve_layout
-
-    assert s.resynth is not None
-    lay = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map)
-    choice = s.cutmap_source()
-    searched = ", ".join(str(p) for p in lay.cut_map_searched)
-    if choice == "official" and lay.cut_map is None:
-        raise ManifestError(f"{s.id}: stages.cutmap.source: 'official' needs cut_map.pkl (searched: {searched})")
-    if choice is not None:
-        return CutmapChoice(source=choice, why="as written in the manifest", cut_map=lay.cut_map)
-    if lay.cut_map is not None:
-        return CutmapChoice(source="official", why=f"default: {lay.cut_map} is there", cut_map=lay.cut_map)
-    return CutmapChoice(source="ours", why=f"default: no cut_map.pkl found (searched: {searched})", cut_map=None)
-
-
-def resynth_cutmap_source(s: Subject) -> CutmapSource:
-    """`resynth_cutmap_choice`'s source."""
-    return resynth_cutmap_choice(s).source
-
-
 def _cutmap_params(s: Subject) -> CutmapStageParams:
     cutmap = s.stages.cutmap.params()
-    if s.source != "resynth":
+    if not source_of(s).user_files:
         return CutmapStageParams(cutmap=cutmap)
     c = resynth_cutmap_choice(s)
-    sha = _file_sha(c.cut_map) if c.cut_map is not None else None
-    _save_hash_memo()
+    sha = file_sha(c.cut_map) if c.cut_map is not None else None
+    save_hash_memo()
     return ResynthCutmapStageParams(cutmap=cutmap, source=c.source, cut_map_sha256=sha)
 
 
@@ -287,7 +198,7 @@ class FaceNormalShardStageParams(ShardStageParams):
 
 def body_normals_kind(s: Subject) -> Literal["face", "vertex"]:
     """body.normals as the body stage resolves it: as written, else 'face' for ReSynth, 'vertex' for demo subjects."""
-    return s.body.normals or ("face" if s.source == "resynth" else "vertex")
+    return s.body.normals or source_of(s).default_normals
 
 
 def _shard_params(s: Subject) -> ShardParams:

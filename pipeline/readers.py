@@ -36,6 +36,7 @@ __all__ = [
     "shards_body_params",
     "shards_meta",
     "shards_source",
+    "source_camera",
     "values_of",
 ]
 
@@ -98,6 +99,14 @@ def shards_source(shards: Path) -> str | None:
         return None
     src = index.get("source") if isinstance(index, dict) else None
     return str(src) if src is not None else None
+
+
+def source_camera(source: str | None) -> str | None:
+    """The evaluation camera of a source ('orthographic' | 'pinhole', ``pipeline.sources.registry``): None for None
+    or a name no source has (an artifact of another version)."""
+    from pipeline.sources.registry import SOURCES
+
+    return SOURCES[source].eval_camera if source in SOURCES else None
 
 
 def shards_body_params(shards: Path) -> dict[str, object] | None:

@@ -10,10 +10,10 @@ import os
 import re
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import yaml
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from pipeline.engine.io import DuplicateKeyError, load_yaml
 from pipeline.errors import FreeclothError, ManifestError, validation_msg
@@ -32,12 +32,13 @@ from pipeline.params import (
     Strict,
     garment_from_manifest,
 )
+from pipeline.sources.registry import SOURCES
 
 
 class Subject(Strict):
     id: str = Field(pattern=r"^[a-z0-9][a-z0-9_.-]*$")
     description: str = ""
-    source: Literal["demo", "resynth"] = "demo"
+    source: str = "demo"  # a name in pipeline.sources.registry.SOURCES
     body: BodySpec = BodySpec()
     # demo: the preset of `garment.type` overridden by the rest (a GarmentSpec); ReSynth: its name only
     garment: GarmentSpec | GarmentTag | None = None
@@ -45,28 +46,31 @@ class Subject(Strict):
     stages: StageParams = StageParams()
     resynth: ResynthSpec | None = None
 
+    @field_validator("source")
+    @classmethod
+    def _known_source(cls, v: str) -> str:
+        if v not in SOURCES:
+            raise ValueError(f"Input should be {' or '.join(repr(k) for k in SOURCES)}")
+        return v
+
     @model_validator(mode="before")
     @classmethod
     def _garment_model(cls, data: Any) -> Any:
         """The garment section becomes its model here, as its presets need the source to read it."""
-        if isinstance(data, dict):
-            demo = data.get("source", "demo") == "demo"
-            data = {**data, "garment": garment_from_manifest(data.get("garment"), demo)}
+        if isinstance(data, dict) and data.get("source", "demo") in SOURCES:  # else the source's own error
+            spec = SOURCES[data.get("source", "demo")].garment == "spec"
+            data = {**data, "garment": garment_from_manifest(data.get("garment"), spec)}
         return data
 
     @model_validator(mode="after")
     def _check(self) -> Subject:
-        if self.source == "resynth":
-            if self.resynth is None:
-                raise ValueError("resynth: required when source is 'resynth'")
-            if self.body.model != "smplx":
-                raise ValueError("body.model: ReSynth subjects need 'smplx' (and body.model_path)")
-        elif not self.frames.sequences:
-            raise ValueError("frames.sequences: at least one sequence is required for demo subjects")
+        validate = SOURCES[self.source].validate
+        if validate is not None:
+            validate(self)
         g = self.garment
         if isinstance(g, GarmentSpec) and g.mode == "simulated" and self.frames.scan.mode != "fused":
             raise ValueError("frames.scan.mode: simulated garments are scanned capture-like: set it to 'fused'")
-        if self.stages.cutmap.source == "official" and self.source != "resynth":
+        if self.stages.cutmap.source == "official" and not SOURCES[self.source].user_files:
             raise ValueError("stages.cutmap.source: 'official' needs a ReSynth subject with FreeCloth's cut_map.pkl")
         return self
 

@@ -8,11 +8,11 @@ import pytest
 
 from pipeline.body.geometry import RayCaster
 from pipeline.body.sdf import signed_distance
+from pipeline.params import ScanSpec
 from pipeline.sources.demo.capture import Surface, camera_rig, capture_samples, fused_scan
 from pipeline.sources.synthetic import synthetic_scene
 from pipeline.stages.render import render_views
 from pipeline.stages.segment import GeometricParams, GeometricSegmenter, gt_loose_masks, mask_iou, surface_components
-from pipeline.subject import ScanSpec
 
 SPEC = ScanSpec(mode="fused", capture_points=60_000, poisson_depth=7, noise=0.001)
 
@@ -121,8 +121,8 @@ def test_the_segmenter_treats_a_welded_scan_as_one_surface(scene: tuple, fused: 
 
 
 def test_new_defaults_stay_out_of_the_keys() -> None:
+    from pipeline.params import FramesSpec
     from pipeline.sources.demo.garments import GarmentSpec
-    from pipeline.subject import FramesSpec
 
     assert "scan" not in FramesSpec().model_dump() and "scan" in FramesSpec(scan=SPEC).model_dump()
     assert "welded_skin_frac" not in GeometricParams().model_dump()

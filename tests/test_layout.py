@@ -109,3 +109,107 @@ def test_dag_declaration_imports_nothing_heavy() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# The parameter models and label codes are the bottom floor: what a manifest validates imports no layer above.
+LEAF_MAY_IMPORT = {"pydantic", "pipeline.errors", "pipeline.labels"}
+
+
+def test_params_and_labels_are_leaves() -> None:
+    for name in ("params.py", "labels.py", "sources/registry.py"):
+        p = ROOT / "pipeline" / name
+        bad = {m for m in _imports(p) if m.split(".")[0] not in sys.stdlib_module_names and m not in LEAF_MAY_IMPORT}
+        assert not bad, f"pipeline/{name} imports {bad}"
+    code = "import sys, pipeline.params, pipeline.subject; print('numpy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "False", "loading a manifest imports numpy"
+
+
+def test_sources_import_no_stage_and_no_dag() -> None:
+    for p in (ROOT / "pipeline" / "sources").rglob("*.py"):
+        bad = {m for m in _imports(p) if m.startswith(("pipeline.stages", "pipeline.dag"))}
+        assert not bad, f"{p.relative_to(ROOT)} imports {bad}"
+
+
+def _source_name_tests(path: Path) -> list[int]:
+    """Lines comparing something with a source's name ('demo', 'resynth'): stages ask the registry instead."""
+    from pipeline.sources.registry import SOURCES
+
+    lines = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Compare) and any(isinstance(op, ast.Eq | ast.NotEq | ast.In) for op in node.ops):
+            for c in [node.left, *node.comparators]:
+                elts = c.elts if isinstance(c, ast.Tuple | ast.List | ast.Set) else [c]
+                if any(isinstance(e, ast.Constant) and e.value in SOURCES for e in elts):
+                    lines.append(node.lineno)
+    return lines
+
+
+def test_no_source_name_tests_outside_the_registry() -> None:
+    files = [ROOT / "cli.py", *(p for d in ("pipeline", "model", "commands") for p in (ROOT / d).rglob("*.py"))]
+    for p in files:
+        if p.name == "registry.py":
+            continue
+        lines = _source_name_tests(p)
+        assert not lines, f"{p.relative_to(ROOT)}:{lines} tests a source's name: ask pipeline.sources.registry"
+
+
+# Rooms that may be larger than the limits, each with the reason; shrink the list, never grow it without one.
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
+LARGE_MODULES = {
+    "cli.py": "every command's options are declared here (typer); the bodies live in commands/",
+    "commands/animate.py": "motion sources, retargeting and the video writer of one command (split pending)",
+    "model/train/loop.py": "the training loop with its resume, DDP and checkpoint paths (split pending)",
+    "pipeline/engine/executors.py": "the local fork pool and the Ray executor share their task protocol",
+    "pipeline/sources/resynth/assets.py": "POP's and FreeCloth's asset formats, each with its checks",
+}
+LONG_FUNCTIONS = {
+    "commands/animate.py:animate_command": "one command's steps in order (motion, posing, export), split pending",
+    "pipeline/sources/resynth/assets.py:corner_uvs_from_raster": "one raster-to-UV algorithm, commented step by step",
+}
+
+
+def test_module_and_function_sizes() -> None:
+    files = [ROOT / "cli.py", *(p for d in ("pipeline", "model", "commands") for p in (ROOT / d).rglob("*.py"))]
+    too_big, too_long = [], []
+    for p in files:
+        rel = p.relative_to(ROOT).as_posix()
+        text = p.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES and rel not in LARGE_MODULES:
+            too_big.append(f"{rel} ({len(text.splitlines())} lines)")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.end_lineno is not None:
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES and f"{rel}:{node.name}" not in LONG_FUNCTIONS:
+                    too_long.append(f"{rel}:{node.name} ({n} lines)")
+    assert not too_big, f"modules over {MAX_MODULE_LINES} lines (split, or allow-list with a reason): {too_big}"
+    assert not too_long, f"functions over {MAX_FUNCTION_LINES} lines (split, or allow-list with a reason): {too_long}"
+    stale = [k for k in LARGE_MODULES if len((ROOT / k).read_text().splitlines()) <= MAX_MODULE_LINES]
+    assert not stale, f"allow-listed but within the limit now (drop them): {stale}"
+
+
+def test_a_new_source_is_one_registry_entry(monkeypatch: pytest.MonkeyPatch) -> None:
+    """CONTRIBUTING's "a new data source": one `Source` (here a tiny one, its frames a function of this test) makes
+    manifests naming it valid, gives them their own keys, and the frames stage runs its frames function."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from pipeline.sources import registry
+    from pipeline.stages.frames import run_frames
+    from pipeline.subject import Subject
+
+    seen: list[str] = []
+
+    def tiny_frames(ctx: object) -> dict[str, int]:
+        seen.append(ctx.params.source)  # type: ignore[attr-defined]
+        return {"frames": 0}
+
+    tiny = dataclasses.replace(registry.SOURCES["demo"], name="tiny", frames=tiny_frames)
+    monkeypatch.setitem(registry.SOURCES, "tiny", tiny)
+    data = find_subject("demo-skirt").model_dump(mode="json")
+    subject = Subject.model_validate({**data, "id": "tiny-skirt", "source": "tiny"})
+    planned = {p.stage.name: p for p in PIPELINE.plan(subject, ["shards"])}
+    assert all(planned[k].key != v for k, v in DEMO_KEYS["demo-skirt"].items())  # the source is in the keys
+    assert run_frames(SimpleNamespace(params=planned["frames"].params)) == {"frames": 0} and seen == ["tiny"]
+    with pytest.raises(ValueError, match="Input should be 'demo' or 'resynth' or 'tiny'"):
+        Subject.model_validate({**data, "source": "tinyy"})

@@ -164,8 +164,9 @@ def test_keys_follow_the_content_of_what_is_read(fakes: dict[str, Any], tmp_path
 
     import pyarrow.parquet as pq
 
-    from pipeline.dag import PIPELINE, use_hash_memo
+    from pipeline.dag import PIPELINE
     from pipeline.engine.cache import Cache
+    from pipeline.engine.filehash import use_hash_memo
     from pipeline.engine.io import load_npz
 
     root, assets = write_freecloth_layout(fakes, tmp_path)

@@ -27,7 +27,7 @@ from model.train.config import resolve_device
 from model.train.data import FrameDataset
 from pipeline.engine.io import read_json
 from pipeline.errors import FreeclothError
-from pipeline.readers import shards_source
+from pipeline.readers import shards_source, source_camera
 
 __all__ = [
     "SPLITS",
@@ -144,7 +144,7 @@ def camera_kind(up_axis: Literal["y", "z"], source: str | None) -> str:
     MSE / FID compare with the paper. source: `pipeline.readers.shards_source` (None when the frames artifact is
     not in the cache: then Y-up data alone is taken for ReSynth).
     """
-    return "pinhole" if source == "resynth" or up_axis == "y" else "orthographic"
+    return "pinhole" if source_camera(source) == "pinhole" or up_axis == "y" else "orthographic"
 
 
 # ----------------------------------------------------------------------------------------------------------- set-up

@@ -8,6 +8,7 @@ Conventions: Z up, the body faces -Y, its left is +X. Orthographic views: 'front
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -16,6 +17,7 @@ import numpy as np
 from pipeline.errors import FreeclothError
 
 View = Literal["front", "back"]
+ORTHO_VIEWS: tuple[View, ...] = ("front", "back")
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -43,6 +45,20 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(acc, faces[:, k], n)
     return normalize(acc).astype(np.float32)
+
+
+def fast_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals, as `vertex_normals` but accumulated with bincount (several times faster;
+    the sums run in another order, so both stay: each keeps its callers' bytes). vertices: (V, 3), faces: (F, 3)
+    -> (V, 3) float32 (zero for unreferenced vertices)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    idx = f.reshape(-1)
+    acc = np.stack([np.bincount(idx, weights=np.repeat(n[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0).astype(np.float32)
 
 
 def barycentric_interpolate(values: np.ndarray, faces: np.ndarray, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -197,6 +213,56 @@ def ortho_camera(
     origin_y = lo[1] - margin if view == "front" else hi[1] + margin
     center = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[2] + hi[2]))
     return OrthoCamera(view, (float(center[0]), float(center[1])), float(pixel_size), height, width, float(origin_y))
+
+
+def camera_direction(camera: OrthoCamera) -> np.ndarray:
+    """(3,) float32 unit viewing direction of an orthographic camera: (0, +1, 0) front, (0, -1, 0) back."""
+    return np.array([0.0, camera.direction_y, 0.0], dtype=np.float32)
+
+
+def camera_arrays(camera: OrthoCamera) -> dict[str, np.ndarray]:
+    """Camera parameters as arrays (for npz): origin (3,) float32 = world centre of pixel (0, 0) on the ray-origin
+    plane; right, down, direction (3,) float32 unit axes of columns, rows and rays; pixel_size () float64 metres;
+    size (2,) int32 (H, W); view () unicode; center (2,) float64 (x, z); origin_y () float64.
+    (`pipeline.engine.io.save_npz` stores 0-d arrays as (1,): `camera_from_arrays` accepts both.)"""
+    o = camera.pixel_centers(np.array([0]), np.array([0]))[0]
+    sx = 1.0 if camera.view == "front" else -1.0
+    return {
+        "origin": o.astype(np.float32),
+        "right": np.array([sx, 0.0, 0.0], dtype=np.float32),
+        "down": np.array([0.0, 0.0, -1.0], dtype=np.float32),
+        "direction": camera_direction(camera),
+        "pixel_size": np.asarray(camera.pixel_size, dtype=np.float64),
+        "size": np.array([camera.height, camera.width], dtype=np.int32),
+        "view": np.asarray(camera.view),
+        "center": np.asarray(camera.center, dtype=np.float64),
+        "origin_y": np.asarray(camera.origin_y, dtype=np.float64),
+    }
+
+
+def camera_from_arrays(arrays: Mapping[str, np.ndarray]) -> OrthoCamera:
+    """Inverse of `camera_arrays` (reads view, center, pixel_size, size, origin_y)."""
+    h, w = (int(x) for x in np.asarray(arrays["size"]).reshape(2))
+    view = str(np.asarray(arrays["view"]).reshape(-1)[0])
+    if view not in ORTHO_VIEWS:
+        raise FreeclothError(f"render: camera view: expected one of {ORTHO_VIEWS}, got {view!r}")
+    cx, cz = (float(x) for x in np.asarray(arrays["center"]).reshape(2))
+    return OrthoCamera(
+        view,  # type: ignore[arg-type]
+        (cx, cz),
+        float(np.asarray(arrays["pixel_size"], dtype=np.float64).reshape(-1)[0]),
+        h,
+        w,
+        float(np.asarray(arrays["origin_y"], dtype=np.float64).reshape(-1)[0]),
+    )
+
+
+def camera_space_normals(normal: np.ndarray, camera: OrthoCamera) -> np.ndarray:
+    """normal: (H, W, 3) world-space -> (H, W, 3) float32 in camera space (x = image right, y = image up,
+    z = towards the viewer), the usual normal-map convention (front and back views then look alike)."""
+    a = camera_arrays(camera)
+    basis = np.stack([a["right"], -a["down"], -a["direction"]], axis=0)  # (3, 3) rows: camera axes in world
+    return (np.asarray(normal, dtype=np.float32) @ basis.T).astype(np.float32)
 
 
 @dataclass(frozen=True)

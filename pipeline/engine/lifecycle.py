@@ -22,8 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.engine.cache import ENGINE_VERSION, MANIFEST, Cache, Pipeline, outside_target, remove_tmp
+from pipeline.engine.cache import Pipeline
 from pipeline.engine.io import fsync_dir, read_json
+from pipeline.engine.manifest import ENGINE_VERSION, MANIFEST
+from pipeline.engine.store import Cache, outside_target, remove_tmp
 from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import FreeclothError
 

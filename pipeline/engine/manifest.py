@@ -17,6 +17,8 @@ from typing import Any, Protocol
 from pipeline.engine.io import canonical_json, read_json, sha256_file
 from pipeline.errors import ArtifactError
 
+ENGINE_VERSION = "2"  # bump when the bytes a stage writes change for the same inputs (e.g. npz level)
+
 MANIFEST = "manifest.json"
 CHECKSUM = "manifest_sha256"
 _SHA = re.compile(r"^[0-9a-f]{64}$")
@@ -96,8 +98,6 @@ def manifest_problems(artifact: _ArtifactLike, engine: str) -> list[str]:
 def verify(artifact: _ArtifactLike, engine: str | None = None) -> list[str]:
     """Check the manifest (above) and re-hash every file against it; returns the problems found (empty = intact)."""
     if engine is None:
-        from pipeline.engine.cache import ENGINE_VERSION
-
         engine = ENGINE_VERSION
     problems = manifest_problems(artifact, engine)
     try:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part
-from pipeline.stages.cutmap import DEFORMED, GENERATED, UNCLOTHED
+from pipeline.labels import DEFORMED, GENERATED, UNCLOTHED
 
 # --------------------------------------------------------------------------------------------------------------------
 # A synthetic scene with exact ground truth (tests, benchmarks)

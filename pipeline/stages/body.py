@@ -24,24 +24,11 @@ def body_model_for(ctx_or_params: Any, cache_root: Path, status: Callable[[str],
 
 
 def run_body(ctx: StageContext) -> dict[str, Any]:
-    from pipeline.body.arrays import build_body_arrays
     from pipeline.body.parts import parts_png
+    from pipeline.sources.registry import resolve, source_of
 
-    p = ctx.params
-    choices: dict[str, Any] = {}  # explicit choices (ReSynth: canonical, normals, part rule) for the manifest
-    notes: list[str] = []  # and the lines the CLI prints for them
-    if p.source == "resynth":
-        from pipeline.sources.resynth.assets import choice_notes, resynth_body
-
-        arrays, choices = resynth_body(p.resynth, p.body)
-        notes = choice_notes(choices)
-    else:
-        normals = p.body.normals or "vertex"
-        arrays = build_body_arrays(
-            body_model_for(p, ctx.cache.root, ctx.status), resolution=p.body.uv_resolution, normals=normals
-        )
-        choices = {"normals": normals} if p.body.normals else {}
-        notes = [f"normals: {normals} [body.normals]"] if choices else []
+    # choices: explicit choices (ReSynth: canonical, normals, part rule) for the manifest; notes: the CLI's lines
+    arrays, choices, notes = resolve(source_of(ctx.params).body)(ctx.params, ctx.cache.root, ctx.status)
     save_npz(ctx.out_dir / "body.npz", **arrays)
     parts_png(
         ctx.out_dir / "parts.png",
@@ -57,6 +44,28 @@ def run_body(ctx: StageContext) -> dict[str, Any]:
         "faces_with_points": len(np.unique(arrays["bp_face"])),
         **({"choices": choices, "notes": notes} if choices else {}),
     }
+
+
+def parametric_body_arrays(
+    p: Any, cache_root: Path, status: Callable[[str], None] | None
+) -> tuple[dict[str, np.ndarray], dict[str, Any], list[str]]:
+    """The body of a parametric model (anny, SMPL-X): (body arrays, choices, notes) of `run_body`."""
+    from pipeline.body.arrays import build_body_arrays
+
+    normals = p.body.normals or "vertex"
+    arrays = build_body_arrays(body_model_for(p, cache_root, status), resolution=p.body.uv_resolution, normals=normals)
+    choices = {"normals": normals} if p.body.normals else {}
+    return arrays, choices, [f"normals: {normals} [body.normals]"] if choices else []
+
+
+def resynth_body_arrays(
+    p: Any, cache_root: Path, status: Callable[[str], None] | None
+) -> tuple[dict[str, np.ndarray], dict[str, Any], list[str]]:
+    """A ReSynth subject's body from its files (``pipeline.sources.resynth.assets``): as `parametric_body_arrays`."""
+    from pipeline.sources.resynth.assets import choice_notes, resynth_body
+
+    arrays, choices = resynth_body(p.resynth, p.body)
+    return arrays, choices, choice_notes(choices)
 
 
 def load_body(art: Artifact) -> dict[str, np.ndarray]:

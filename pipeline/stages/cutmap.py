@@ -381,13 +381,14 @@ def run_cutmap(ctx: StageContext) -> dict[str, Any]:
 def _resynth_cut_map(ctx: StageContext, n_points: int) -> tuple[Any, np.ndarray | None]:
     """(how the source was chosen, FreeCloth's labels (N,) uint8 or None when no cut_map.pkl is found). The file must
     still be the one the key was made from (its sha256 is in the params)."""
-    from pipeline.dag import _file_sha, resynth_cutmap_choice
+    from pipeline.engine.filehash import file_sha
     from pipeline.sources.resynth.cutmap import load_cut_map
+    from pipeline.sources.resynth.layout import resynth_cutmap_choice
 
     choice = resynth_cutmap_choice(ctx.subject)
     if choice.cut_map is None:
         return choice, None
-    if _file_sha(choice.cut_map) != ctx.params.cut_map_sha256:
+    if file_sha(choice.cut_map) != ctx.params.cut_map_sha256:
         raise FreeclothError(f"{choice.cut_map}: changed while freecloth was running: run the command again")
     return choice, load_cut_map(choice.cut_map, ctx.subject.resynth.subject, n_points)
 

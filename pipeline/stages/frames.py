@@ -59,12 +59,18 @@ def _frame_job(job: tuple[int, np.ndarray, int]) -> tuple[int, bytes, float, dic
 
 
 def run_frames(ctx: StageContext) -> dict[str, Any]:
+    """The frames of the subject's source (``pipeline.sources.registry``)."""
+    from pipeline.sources.registry import resolve, source_of
+
+    return resolve(source_of(ctx.params).frames)(ctx)  # type: ignore[no-any-return]
+
+
+def run_demo_frames(ctx: StageContext) -> dict[str, Any]:
+    """The demo source's frames: anny posed by the pose sequences, in procedural (or simulated) garments."""
     from pipeline.sources.demo.poses import canonical_distance, sequence_poses
     from pipeline.stages.body import body_model_for, load_body
 
     p = ctx.params
-    if p.source != "demo":
-        return _run_frames_resynth(ctx)
     body = load_body(ctx.inputs["body"])
     model = body_model_for(ctx.subject, ctx.cache.root)
     garment = p.garment
@@ -153,7 +159,7 @@ def _resynth_job(rec: dict[str, Any]) -> tuple[int, dict[str, np.ndarray]]:
     return rec["id"], arrays
 
 
-def _run_frames_resynth(ctx: StageContext) -> dict[str, Any]:
+def run_resynth_frames(ctx: StageContext) -> dict[str, Any]:
     """ReSynth frames: every npz of <root>/<subject>/{train,test}; the split is the folder's. FreeCloth's cut map is
     not part of the frames (bp_gt_label 255): the cutmap stage reads it, so editing it stales only what follows."""
     from pipeline.sources.resynth.frames import resynth_index

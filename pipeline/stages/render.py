@@ -21,12 +21,23 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.body.geometry import OrthoCamera, RayCaster, normalize, ortho_camera, vertex_normals
+from pipeline.body.geometry import (  # the camera helpers live in the body layer; re-exported for the render's readers
+    ORTHO_VIEWS,
+    OrthoCamera,
+    RayCaster,
+    camera_arrays,
+    camera_direction,
+    camera_from_arrays,
+    camera_space_normals,
+    normalize,
+    ortho_camera,
+    vertex_normals,
+)
 from pipeline.engine.cache import Artifact, StageContext
 from pipeline.engine.io import load_npz, save_npz, save_png
 from pipeline.errors import FreeclothError
 
-VIEWS = ("front", "back")
+VIEWS = ORTHO_VIEWS
 DEFAULT_MARGIN = 0.05
 # Per-view image arrays of `render_views` (plus the "camera" entry).
 VIEW_IMAGE_KEYS = ("normal", "hit", "point", "face", "bary", "depth")
@@ -34,48 +45,6 @@ VIEW_IMAGE_KEYS = ("normal", "hit", "point", "face", "bary", "depth")
 
 # --------------------------------------------------------------------------------------------------------------------
 # Cameras
-
-
-def camera_direction(camera: OrthoCamera) -> np.ndarray:
-    """(3,) float32 unit viewing direction of an orthographic camera: (0, +1, 0) front, (0, -1, 0) back."""
-    return np.array([0.0, camera.direction_y, 0.0], dtype=np.float32)
-
-
-def camera_arrays(camera: OrthoCamera) -> dict[str, np.ndarray]:
-    """Camera parameters as arrays (for npz): origin (3,) float32 = world centre of pixel (0, 0) on the ray-origin
-    plane; right, down, direction (3,) float32 unit axes of columns, rows and rays; pixel_size () float64 metres;
-    size (2,) int32 (H, W); view () unicode; center (2,) float64 (x, z); origin_y () float64.
-    (`pipeline.engine.io.save_npz` stores 0-d arrays as (1,): `camera_from_arrays` accepts both.)"""
-    o = camera.pixel_centers(np.array([0]), np.array([0]))[0]
-    sx = 1.0 if camera.view == "front" else -1.0
-    return {
-        "origin": o.astype(np.float32),
-        "right": np.array([sx, 0.0, 0.0], dtype=np.float32),
-        "down": np.array([0.0, 0.0, -1.0], dtype=np.float32),
-        "direction": camera_direction(camera),
-        "pixel_size": np.asarray(camera.pixel_size, dtype=np.float64),
-        "size": np.array([camera.height, camera.width], dtype=np.int32),
-        "view": np.asarray(camera.view),
-        "center": np.asarray(camera.center, dtype=np.float64),
-        "origin_y": np.asarray(camera.origin_y, dtype=np.float64),
-    }
-
-
-def camera_from_arrays(arrays: Mapping[str, np.ndarray]) -> OrthoCamera:
-    """Inverse of `camera_arrays` (reads view, center, pixel_size, size, origin_y)."""
-    h, w = (int(x) for x in np.asarray(arrays["size"]).reshape(2))
-    view = str(np.asarray(arrays["view"]).reshape(-1)[0])
-    if view not in VIEWS:
-        raise FreeclothError(f"render: camera view: expected one of {VIEWS}, got {view!r}")
-    cx, cz = (float(x) for x in np.asarray(arrays["center"]).reshape(2))
-    return OrthoCamera(
-        view,  # type: ignore[arg-type]
-        (cx, cz),
-        float(np.asarray(arrays["pixel_size"], dtype=np.float64).reshape(-1)[0]),
-        h,
-        w,
-        float(np.asarray(arrays["origin_y"], dtype=np.float64).reshape(-1)[0]),
-    )
 
 
 def frame_cameras(
@@ -200,14 +169,6 @@ def render_views(
 
 # --------------------------------------------------------------------------------------------------------------------
 # Images and storage
-
-
-def camera_space_normals(normal: np.ndarray, camera: OrthoCamera) -> np.ndarray:
-    """normal: (H, W, 3) world-space -> (H, W, 3) float32 in camera space (x = image right, y = image up,
-    z = towards the viewer), the usual normal-map convention (front and back views then look alike)."""
-    a = camera_arrays(camera)
-    basis = np.stack([a["right"], -a["down"], -a["direction"]], axis=0)  # (3, 3) rows: camera axes in world
-    return (np.asarray(normal, dtype=np.float32) @ basis.T).astype(np.float32)
 
 
 def normal_image(

@@ -301,7 +301,9 @@ class _FrameArrays:
         self.normals = getattr(ctx.params, "body_normals", "vertex")  # posed normals of the kind body.normals names
         self.model = None
         self.skin: dict[str, np.ndarray] = {}
-        if ctx.subject.source == "demo":  # parametric body: per-frame bones + skinning replace (V, 3, 4) reads
+        from pipeline.sources.registry import source_of
+
+        if source_of(ctx.subject).parametric_body:  # per-frame bones + skinning replace (V, 4, 4) reads
             self.model = body_model_for(ctx.subject, ctx.cache.root)
             self.skin = {"skin_indices": self.model.skin_indices, "skin_weights": self.model.skin_weights}
         # ReSynth: FreeCloth's cut map comes through the cutmap artifact (the frames carry 255, see the frames stage)

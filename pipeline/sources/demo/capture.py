@@ -88,7 +88,7 @@ def _union(surfaces: Sequence[Surface]) -> tuple[np.ndarray, np.ndarray, np.ndar
 def capture_samples(surfaces: Sequence[Surface], spec: ScanSpec, seed: int) -> CaptureSamples:
     """Dense samples of the surfaces that the capture rig sees, with noise along the normals (see the module
     docstring). Deterministic for a seed."""
-    from pipeline.sources.demo.scan import fast_vertex_normals
+    from pipeline.body.geometry import fast_vertex_normals
 
     v, f, flab = _union(surfaces)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x63617074]))
@@ -126,8 +126,8 @@ def fused_scan(surfaces: Sequence[Surface], spec: ScanSpec, n_points: int, seed:
     """
     from scipy.spatial import cKDTree
 
+    from pipeline.body.geometry import fast_vertex_normals
     from pipeline.body.reconstruct import scan_mesh_from_points
-    from pipeline.sources.demo.scan import fast_vertex_normals
 
     cap = capture_samples(surfaces, spec, seed)
     sv, sf = scan_mesh_from_points(cap.points, cap.normals, depth=int(spec.poisson_depth))

@@ -18,8 +18,16 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.body.geometry import barycentric_interpolate, ortho_camera, ray_cast, sample_surface
+from pipeline.body.geometry import (
+    barycentric_interpolate,
+    camera_space_normals,
+    fast_vertex_normals,
+    ortho_camera,
+    ray_cast,
+    sample_surface,
+)
 from pipeline.body.parts import UNCLOTHED_PARTS
+from pipeline.labels import DEFORMED, GENERATED, LABEL_LOOSE, LABEL_NEAR, LABEL_SKIN, UNCLOTHED
 from pipeline.params import ScanSpec
 from pipeline.sources.demo.garments import (
     CHECK_RADIUS,
@@ -32,25 +40,9 @@ from pipeline.sources.demo.garments import (
     garment_rig,
     near_signed_distance,
 )
+from pipeline.sources.frames_contract import FRAME_ARRAYS, FRAME_KEYS, contract_frame  # noqa: F401 (re-exported)
 
-LABEL_SKIN, LABEL_NEAR, LABEL_LOOSE = 0, 1, 2
-GT_UNCLOTHED, GT_DEFORMED, GT_GENERATED = 0, 1, 2
-
-# The frames stage's per-frame arrays: name -> (dtype, shape description).
-FRAME_ARRAYS: dict[str, tuple[np.dtype, str]] = {
-    "pose": (np.dtype(np.float32), "(P,)"),
-    "posed_vertices": (np.dtype(np.float32), "(V, 3)"),
-    "vertex_transforms": (np.dtype(np.float32), "(V, 4, 4)"),
-    "scan_vertices": (np.dtype(np.float32), "(Vs, 3)"),
-    "scan_faces": (np.dtype(np.int32), "(Fs, 3)"),
-    "scan_face_label": (np.dtype(np.uint8), "(Fs,)"),
-    "scan_points": (np.dtype(np.float32), "(S, 3)"),
-    "scan_normals": (np.dtype(np.float32), "(S, 3)"),
-    "scan_label": (np.dtype(np.uint8), "(S,)"),
-    "bp_gt_label": (np.dtype(np.uint8), "(N,)"),
-    "clearance": (np.dtype(np.float32), "(1,)"),
-}
-FRAME_KEYS: tuple[str, ...] = tuple(FRAME_ARRAYS)
+GT_UNCLOTHED, GT_DEFORMED, GT_GENERATED = UNCLOTHED, DEFORMED, GENERATED
 
 
 @dataclass(frozen=True)
@@ -196,19 +188,6 @@ class ScanSamples:
     face: np.ndarray
 
 
-def fast_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (as ``geometry.vertex_normals``, accumulated with bincount: several times
-    faster). vertices: (V, 3), faces: (F, 3) -> (V, 3) float32 (zero for unreferenced vertices)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    tri = v[f]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    idx = f.reshape(-1)
-    acc = np.stack([np.bincount(idx, weights=np.repeat(n[:, c], 3), minlength=len(v)) for c in range(3)], axis=1)
-    norm = np.linalg.norm(acc, axis=1, keepdims=True)
-    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0).astype(np.float32)
-
-
 def sample_scan(scan: ScanMesh, n: int, seed: int) -> ScanSamples:
     """n area-uniform points on the scan (``geometry.sample_surface``, seeded), with normals interpolated from the
     scan's vertex normals (the face normal where that is degenerate)."""
@@ -315,7 +294,7 @@ def build_frame(
         "bp_gt_label": labels,
         "clearance": np.array([clear], dtype=np.float32),
     }
-    return {k: np.ascontiguousarray(out[k], dtype=FRAME_ARRAYS[k][0]) for k in FRAME_KEYS}
+    return contract_frame(out)
 
 
 def _scan_arrays(
@@ -428,8 +407,6 @@ def _sheet_tile(f: Mapping[str, np.ndarray], cam: Any, color: str) -> np.ndarray
         lab = np.asarray(f["scan_label"])[sel] if color == "label" else None
         m = None
     if color == "normal":  # camera-space normals, as the render stage shows them (front and back alike)
-        from pipeline.stages.render import camera_space_normals
-
         col = np.clip(camera_space_normals(n, cam) * 127.5 + 128.0, 0, 255).astype(np.uint8)
     else:
         assert lab is not None

@@ -17,8 +17,6 @@ from pipeline.sources.demo.clearance import CHECK_RADIUS, near_signed_distance
 from pipeline.sources.demo.garments import GarmentSpec
 from pipeline.sources.demo.rig import build_top, garment_rig
 from pipeline.sources.demo.scan import (
-    FRAME_ARRAYS,
-    FRAME_KEYS,
     GT_DEFORMED,
     GT_GENERATED,
     GT_UNCLOTHED,
@@ -27,6 +25,7 @@ from pipeline.sources.demo.scan import (
     LABEL_SKIN,
 )
 from pipeline.sources.demo.simulate import closed_garment
+from pipeline.sources.frames_contract import FRAME_KEYS, contract_frame
 
 SIM_FRAME_KEYS: tuple[str, ...] = (*FRAME_KEYS, "garment_vertices")
 
@@ -96,5 +95,4 @@ def build_sim_frame(
         "clearance": np.array([clear], dtype=np.float32),
         "garment_vertices": cloth,
     }
-    dtypes = {**{k: v[0] for k, v in FRAME_ARRAYS.items()}, "garment_vertices": np.dtype(np.float32)}
-    return {k: np.ascontiguousarray(out[k], dtype=dtypes[k]) for k in SIM_FRAME_KEYS}
+    return contract_frame(out, extra={"garment_vertices": "float32"})

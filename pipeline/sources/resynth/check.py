@@ -19,7 +19,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from pipeline.errors import FreeclothError
-from pipeline.sources.resynth.layout import FACES_MASK_FILE, SPLITS_READ, ResynthLayout, resolve_layout
+from pipeline.sources.resynth.layout import (
+    FACES_MASK_FILE,
+    SPLITS_READ,
+    ResynthLayout,
+    resolve_layout,
+    resynth_cutmap_choice,
+)
 
 
 class Progress(Protocol):
@@ -296,9 +302,8 @@ def _check_cut_map(rep: CheckReport, lay: ResynthLayout, subject: Any, uv: Any) 
 def _check_choices(rep: CheckReport, subject: Any, model: Any, uv: Any, canonical: np.ndarray | None) -> None:
     from pipeline.body.parts import point_parts
     from pipeline.body.points import point_normals
-    from pipeline.dag import resynth_cutmap_source
 
-    source = _guard(rep, "cut map", lambda: resynth_cutmap_source(subject))
+    source = _guard(rep, "cut map", lambda: resynth_cutmap_choice(subject).source)
     if source is not None:
         how = (
             "as written"

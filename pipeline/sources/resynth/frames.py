@@ -15,26 +15,15 @@ from pipeline.body.parts import Part
 from pipeline.body.reconstruct import scan_mesh_from_points
 from pipeline.body.smplx import axes_points, axes_rotations
 from pipeline.errors import FreeclothError
+from pipeline.labels import NO_LABEL
+from pipeline.sources.frames_contract import FRAME_KEYS
 from pipeline.sources.resynth.layout import find_subject_dir
 from pipeline.userfiles import Npz, check_array, check_finite
 
 SPLITS: tuple[str, ...] = ("train", "test")
 
 
-UNKNOWN_LABEL = 255
-FRAME_KEYS: tuple[str, ...] = (
-    "pose",
-    "posed_vertices",
-    "vertex_transforms",
-    "scan_points",
-    "scan_normals",
-    "scan_label",
-    "bp_gt_label",
-    "clearance",
-    "scan_vertices",
-    "scan_faces",
-    "scan_face_label",
-)
+UNKNOWN_LABEL = NO_LABEL
 
 
 def minimal_body_shape_path(root: Path | str, subject: str) -> Path:
@@ -282,7 +271,7 @@ def resynth_frame_arrays(
         sv, sf = scan_mesh_from_points(pts, nrm, depth=mesh_depth)
     else:
         sv, sf = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
-    return {
+    out = {
         "pose": part_rotations(rot, vertex_parts),
         "posed_vertices": posed.astype(np.float32),
         "vertex_transforms": vertex_transforms_from(rot, cano, posed),
@@ -295,6 +284,7 @@ def resynth_frame_arrays(
         "scan_faces": sf,
         "scan_face_label": np.full(len(sf), UNKNOWN_LABEL, dtype=np.uint8),
     }
+    return {k: out[k] for k in FRAME_KEYS}  # the contract's order; its dtypes are this function's (tests pin them)
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pipeline.errors import FreeclothError
 
@@ -204,3 +204,32 @@ def resolve_layout(root: Path | str, subject: str, cut_map: Path | str | None = 
         cut_map_explicit=cut_map is not None,
         extra_splits=extra,
     )
+
+
+@dataclass(frozen=True)
+class CutmapChoice:
+    """How a ReSynth subject's cut map source was chosen. source: 'ours' | 'official'; why: one line for the user;
+    cut_map: FreeCloth's cut_map.pkl when found (named in resynth.cut_map or beside the subject folders)."""
+
+    source: Literal["ours", "official"]
+    why: str
+    cut_map: Path | None
+
+
+def resynth_cutmap_choice(s: Any) -> CutmapChoice:
+    """stages.cutmap.source of a ReSynth subject: as written, else 'official' when FreeCloth's cut_map.pkl is there
+    (what a FreeCloth user expects), else 'ours'. 'official' without the file is an error naming the paths searched.
+    s: a `pipeline.subject.Subject` with a resynth section."""
+    from pipeline.errors import ManifestError
+
+    assert s.resynth is not None
+    lay = resolve_layout(s.resynth.root, s.resynth.subject, s.resynth.cut_map)
+    choice = s.cutmap_source()
+    searched = ", ".join(str(p) for p in lay.cut_map_searched)
+    if choice == "official" and lay.cut_map is None:
+        raise ManifestError(f"{s.id}: stages.cutmap.source: 'official' needs cut_map.pkl (searched: {searched})")
+    if choice is not None:
+        return CutmapChoice(source=choice, why="as written in the manifest", cut_map=lay.cut_map)
+    if lay.cut_map is not None:
+        return CutmapChoice(source="official", why=f"default: {lay.cut_map} is there", cut_map=lay.cut_map)
+    return CutmapChoice(source="ours", why=f"default: no cut_map.pkl found (searched: {searched})", cut_map=None)
