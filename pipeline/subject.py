@@ -57,8 +57,9 @@ class Subject(Strict):
     @classmethod
     def _garment_model(cls, data: Any) -> Any:
         """The garment section becomes its model here, as its presets need the source to read it."""
-        if isinstance(data, dict) and data.get("source", "demo") in SOURCES:  # else the source's own error
-            spec = SOURCES[data.get("source", "demo")].garment == "spec"
+        src = data.get("source", "demo") if isinstance(data, dict) else None
+        if isinstance(src, str) and src in SOURCES:  # else the source field's own error
+            spec = SOURCES[src].garment == "spec"
             data = {**data, "garment": garment_from_manifest(data.get("garment"), spec)}
         return data
 
