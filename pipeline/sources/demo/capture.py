@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.body.geometry import RayCaster, barycentric_interpolate, normalize, sample_surface
 
 # The frames' scan options live with the manifest models (pipeline.subject), re-exported here for the source.
-from pipeline.subject import ScanSpec
+from pipeline.params import ScanSpec
 
 __all__ = ["CaptureSamples", "ScanSpec", "Surface", "camera_rig", "capture_samples", "fused_scan"]
 
@@ -88,7 +88,7 @@ def _union(surfaces: Sequence[Surface]) -> tuple[np.ndarray, np.ndarray, np.ndar
 def capture_samples(surfaces: Sequence[Surface], spec: ScanSpec, seed: int) -> CaptureSamples:
     """Dense samples of the surfaces that the capture rig sees, with noise along the normals (see the module
     docstring). Deterministic for a seed."""
-    from pipeline.sources.demo.scan import fast_vertex_normals
+    from pipeline.body.geometry import fast_vertex_normals
 
     v, f, flab = _union(surfaces)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x63617074]))
@@ -126,8 +126,8 @@ def fused_scan(surfaces: Sequence[Surface], spec: ScanSpec, n_points: int, seed:
     """
     from scipy.spatial import cKDTree
 
+    from pipeline.body.geometry import fast_vertex_normals
     from pipeline.body.reconstruct import scan_mesh_from_points
-    from pipeline.sources.demo.scan import fast_vertex_normals
 
     cap = capture_samples(surfaces, spec, seed)
     sv, sf = scan_mesh_from_points(cap.points, cap.normals, depth=int(spec.poisson_depth))
