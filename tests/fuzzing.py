@@ -63,3 +63,15 @@ def mutate(doc: dict, path: tuple, op: str, value: Any, root_key: str | None = N
     else:
         parent[last] = value
     return doc
+
+
+def paths(node: Any, prefix: tuple = ()) -> list[tuple]:
+    """Every path into a nested dict / list document (the empty path included), for `mutate`."""
+    out = [prefix]
+    if isinstance(node, dict):
+        for k, v in node.items():
+            out += paths(v, (*prefix, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            out += paths(v, (*prefix, i))
+    return out

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 import yaml
-from fuzzing import assert_one_line, fuzz, mutate
+from fuzzing import assert_one_line, fuzz, mutate, paths
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -61,17 +61,6 @@ def check_config(path: Path) -> TrainConfig | None:
     return cfg
 
 
-def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
-    out = [prefix]
-    if isinstance(node, dict):
-        for k, v in node.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            out += _paths(v, (*prefix, i))
-    return out
-
-
 @fuzz(60)
 @given(tree=trees, suffix=st.sampled_from([".yaml", ".json"]))
 def test_random_config_trees(tmp_path_factory, tree: Any, suffix: str) -> None:
@@ -85,7 +74,7 @@ def test_random_config_trees(tmp_path_factory, tree: Any, suffix: str) -> None:
 def test_mutated_full_configs(tmp_path_factory, data: st.DataObject) -> None:
     doc = copy.deepcopy(BASE)
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        path = data.draw(st.sampled_from(_paths(doc)), label="path")
+        path = data.draw(st.sampled_from(paths(doc)), label="path")
         op = data.draw(st.sampled_from(["replace", "delete", "add"]), label="op")
         doc = mutate(doc, path, op, data.draw(trees, label="value"))
     p = tmp_path_factory.mktemp("c") / "train.yaml"

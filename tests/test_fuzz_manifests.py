@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from fuzzing import assert_one_line, fuzz, mutate
+from fuzzing import assert_one_line, fuzz, mutate, paths
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -62,23 +62,12 @@ def test_random_yaml_trees(tmp_path_factory, tree: Any) -> None:
     check(p)
 
 
-def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
-    out = [prefix]
-    if isinstance(node, dict):
-        for k, v in node.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            out += _paths(v, (*prefix, i))
-    return out
-
-
 @fuzz(120)
 @given(data=st.data(), name=st.sampled_from(sorted(DEMOS)))
 def test_mutated_demo_manifests(tmp_path_factory, data: st.DataObject, name: str) -> None:
     doc = yaml.safe_load(DEMOS[name])
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
-        path = data.draw(st.sampled_from(_paths(doc)), label="path")
+        path = data.draw(st.sampled_from(paths(doc)), label="path")
         op = data.draw(st.sampled_from(["replace", "delete", "add"]), label="op")
         doc = mutate(doc, path, op, data.draw(trees, label="value"), "bogus")
     p = tmp_path_factory.mktemp("m") / f"{name}.yaml"

@@ -72,7 +72,8 @@ def test_rerun_is_cached_and_one_param_invalidates_downstream_only(demo_pipeline
     s, cache = demo_pipeline["subject"], demo_pipeline["cache"]
     again = PIPELINE.run(s, cache, ["shards"])
     assert all(r.status == "cached" for r in again.values())
-    changed = s.model_copy(update={"stages": s.stages.model_copy(update={"cutmap": {"vote_radius": 0.02}})})
+    cutmap = s.stages.cutmap.model_validate({**s.stages.cutmap.model_dump(), "vote_radius": 0.02})
+    changed = s.model_copy(update={"stages": s.stages.model_copy(update={"cutmap": cutmap})})
     plan_old = {p.stage.name: p.key for p in PIPELINE.plan(s, ["shards"])}
     plan_new = {p.stage.name: p.key for p in PIPELINE.plan(changed, ["shards"])}
     same = [n for n in plan_old if plan_old[n] == plan_new[n]]
