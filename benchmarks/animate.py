@@ -11,7 +11,7 @@ get the same intra-op thread count (`--threads`). `--pose` adds the body posing 
 `freecloth animate` pays per frame on top.
 
 Run: .venv/bin/python benchmarks/animate.py [--subject demo-skirt] [--presets tiny official] [--reps 5]
-     [--threads 1 2] [--device cpu|cuda] [--cache-dir DIR]
+     [--threads 1 2] [--device cpu|cuda] [--pose] [--profile] [--cache-dir DIR]
 """
 
 from __future__ import annotations
@@ -36,6 +36,19 @@ from pipeline.engine.cache import Cache
 from pipeline.subject import find_subject
 
 
+def print_profile(model: FreeCloth, frame: tuple[torch.Tensor, torch.Tensor], preset: str, top: int = 8) -> None:
+    """The `top` torch operators by self CPU time in one eager frame (torch.profiler, 1 thread), as shares."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.set_num_threads(1)
+    with torch.no_grad(), profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.predict(*frame)
+    ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in ops) or 1.0
+    shares = ", ".join(f"{e.key} {100 * e.self_cpu_time_total / total:.0f} %" for e in ops[:top])
+    print(f"  ({preset}, one torch frame, self CPU by operator: {shares})")
+
+
 def median_seconds(fn, frames, reps: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
     """Median (wall, process CPU) seconds of fn(verts, transform) over `reps` frames (cycling through `frames`),
     after one warm-up. On a shared machine the CPU seconds depend much less on the other jobs than the wall time."""
@@ -58,6 +71,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[1])
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--pose", action="store_true", help="also time AnnyBody.pose per frame")
+    ap.add_argument("--profile", action="store_true", help="also the torch operators' shares of one eager frame")
     ap.add_argument("--cache-dir", default=os.environ.get("FREECLOTH_CACHE", "~/.cache/freecloth"))
     args = ap.parse_args()
 
@@ -106,6 +120,8 @@ def main() -> None:
                     flush=True,
                 )
             print(f"  ({preset}: {model.parameter_counts()['networks']:,} network parameters, ONNX {size_mb:.1f} MB)")
+            if args.profile:
+                print_profile(model, frames_t[0], preset)
     if args.pose:
         from pipeline.body.anny import AnnyBody
 
