@@ -375,7 +375,9 @@ def main() -> int:
         raise FreeclothError(
             f"--variants: {', '.join(unknown)} not in {args.config} (have {', '.join(spec['variants'])})"
         )
-    curve = sorted(set(args.curve if args.curve is not None else [int(x) for x in spec.get("curve", [])]))
+    # `steps: N` (options.yaml and older configs): a curve of one point
+    points = spec.get("curve") or ([spec["steps"]] if "steps" in spec else [])
+    curve = sorted(set(args.curve if args.curve is not None else [int(x) for x in points]))
     if not curve or curve[0] < 1:
         raise FreeclothError(f"{args.config}: curve: a list of positive training steps is required")
     rule = {"window": 0.25, "tolerance": 0.02, **(spec.get("convergence") or {})}
