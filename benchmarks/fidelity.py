@@ -122,6 +122,10 @@ def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: 
                 return {"step": done, "reused": True, "cpu_s": 0.0, "wall_s": 0.0}
             resume = True
     if not resume and run_dir.exists():
+        # replaced only when everything in it is what train and this benchmark write there
+        foreign = [p.name for p in run_dir.iterdir() if not _ours(p.name)]
+        if foreign:
+            raise FreeclothError(f"{run_dir}: holds {', '.join(sorted(foreign)[:5])}, not written by this benchmark")
         shutil.rmtree(run_dir)  # the benchmark's own run directory of another config
     from rich.console import Console
 
@@ -137,6 +141,12 @@ def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: 
     }
     write_json(budget_path, budget)
     return {"step": res.step, "reused": False, "cpu_s": cpu, "wall_s": wall, "last_loss": res.losses[-1]}
+
+
+def _ours(name: str) -> bool:
+    """A name that `train` (its run files and marker) or this benchmark (budget, evaluations, checks) writes."""
+    files = {"config.json", "metrics.jsonl", CHECKPOINT, ".freecloth-run.json", "budget.json"}
+    return name in files or name.startswith(("eval-", "settled-step", "train-eval-step"))
 
 
 def stamp_of(*parts: Any) -> str:
