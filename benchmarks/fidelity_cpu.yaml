@@ -17,8 +17,10 @@ train:
 curve: [30, 75, 150, 225, 300]  # 30 and 75: the frame visits of the earlier 120- and 300-step runs at batch 2
 convergence: {window: 0.25, tolerance: 0.02}
 seeds: [0, 1, 2]
-subjects:
+subjects:  # in the issue's order; sim-longdress is the paper's case
   sim-longdress: {}
+  sim-skirt: {}
+  demo-longdress: {}
 variants:
   hybrid: {}
   deform-only: {deform_only: true}

@@ -10,14 +10,16 @@ train:
   log_every: 5
   loss: {normal_start_epoch: 1}
   model: {flip: posed-x}
-curve: [30, 75, 150]
+curve: [75, 150]
 convergence: {window: 0.25, tolerance: 0.02}
 seeds: [0, 1, 2]
 subjects:
   sim-longdress: {}
 variants:
-  ng-32768: {generated_points: 32768}
   ng-16384: {generated_points: 16384}
+  ng-32768: {generated_points: 32768}
+  # the same run config as fidelity_cpu.yaml's hybrid (whose 150-step evaluation is the 4,096 row of the README's
+  # table): `--variants ng-16384 ng-32768` skips retraining it
   ng-4096: {generated_points: 4096}
 eval:
   split: test

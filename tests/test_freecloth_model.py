@@ -671,3 +671,93 @@ def test_loss_forms_on_a_model_output(synthetic_shards: Path) -> None:
     # Chamfer / normal forms: the same matches, point vs plane m2s, ‖·‖₁ vs its mean
     assert float(paper["s2m"]) == pytest.approx(float(official["s2m"]), rel=1e-6)
     assert float(paper["m2s"]) > float(official["m2s"])
+
+
+def _anchored(root: Path, seed: int = 0) -> FreeCloth:
+    cfg = ModelConfig.tiny()
+    cfg = cfg.replace(generator=dataclasses.replace(cfg.generator, anchor="body"))
+    torch.manual_seed(seed)
+    return FreeCloth(cfg, SubjectConstants.load(root))
+
+
+def test_body_anchored_generator_starts_on_the_loose_body_points_and_learns_away(synthetic_shards: Path) -> None:
+    from scipy.spatial import cKDTree
+
+    model = _anchored(synthetic_shards)
+    consts = SubjectConstants.load(synthetic_shards)
+    loose = consts.bp_canonical[consts.cutmap == GENERATED].double().numpy()
+    gen = model.generator
+    assert gen is not None
+    n = gen.n_points
+    anchors = gen.anchor_xyz.double().numpy()
+    # every anchor is one of the generated region's canonical body points; distinct while there are enough of them
+    assert float(cKDTree(loose).query(anchors)[0].max()) == 0.0
+    assert len(np.unique(anchors, axis=0)) == min(n, len(loose))
+    # untrained, in eval and training mode, the generated points are the anchors and their normals the body's
+    batch = _batch(synthetic_shards, [0, 1])
+    out = model.eval()(batch["verts_xyz"], batch["verts_transform"])
+    assert torch.equal(out.generated, gen.anchor_xyz.expand(2, -1, -1))
+    normals = out.normals[:, -n:]
+    assert torch.allclose(normals, torch.nn.functional.normalize(gen.anchor_normal, dim=-1).expand(2, -1, -1))
+    # one optimiser step on a Chamfer-like target moves them, and the step after reaches the inner layers too
+    model.train()
+    opt = torch.optim.Adam(gen.parameters(), lr=1e-2)
+    target = torch.from_numpy(loose).float().mean(0)
+    inner = gen.linears[0].weight.detach().clone()
+    with torch.enable_grad():
+        for _ in range(2):
+            opt.zero_grad()
+            model(batch["verts_xyz"], batch["verts_transform"]).generated.sub(target).square().sum().backward()
+            opt.step()
+    moved = model.eval()(batch["verts_xyz"], batch["verts_transform"]).generated
+    assert float((moved - gen.anchor_xyz).abs().max()) > 1e-4
+    assert not torch.equal(gen.linears[0].weight, inner)
+
+
+def test_body_anchors_are_deterministic_and_rebuilt_for_a_checkpoint(synthetic_shards: Path) -> None:
+    a, b = _anchored(synthetic_shards, seed=0), _anchored(synthetic_shards, seed=1)
+    assert a.generator is not None and b.generator is not None
+    assert torch.equal(a.generator.anchor_xyz, b.generator.anchor_xyz)  # from the subject, not the seed
+    # not in the state dict: a checkpoint loads into a freshly built model, which has the same anchors
+    assert not any("anchor" in k for k in a.state_dict())
+    b.load_state_dict(a.state_dict())
+    batch = _batch(synthetic_shards, [0])
+    assert torch.equal(
+        a.eval()(batch["verts_xyz"], batch["verts_transform"]).points,
+        b.eval()(batch["verts_xyz"], batch["verts_transform"]).points,
+    )
+
+
+def test_generator_anchor_is_validated() -> None:
+    from pipeline.errors import FreeclothError
+
+    cfg = ModelConfig.tiny()
+    with pytest.raises(FreeclothError, match=r"generator\.anchor: 'skin' is not one of box, body"):
+        cfg.replace(generator=dataclasses.replace(cfg.generator, anchor="skin"))
+
+
+def test_body_anchors_give_each_part_its_own_points_in_primitive_order() -> None:
+    from model.net.generator import body_anchors
+
+    # four well-separated parts, 40 candidate points around each; 8 primitives of 20 points (two per part)
+    g = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    parts = centres[:, None] + 0.05 * torch.randn(4, 30, 3, generator=g)
+    cand = (centres[:, None] + 0.05 * torch.randn(4, 40, 3, generator=g)).reshape(-1, 3)[
+        torch.randperm(160, generator=g)
+    ]
+    normal = torch.nn.functional.normalize(torch.randn(160, 3, generator=g), dim=-1)
+    xyz, nrm = body_anchors(cand, normal, parts, n_primitives=8, per_primitive=20)
+    assert xyz.shape == nrm.shape == (160, 3)
+    part_of_row = (torch.cdist(xyz, centres).argmin(1)).reshape(8, 20)
+    assert torch.equal(part_of_row, torch.arange(8)[:, None].expand(8, 20) // 2)  # primitive k ← part k // 2
+    row_of = {tuple(p.tolist()): i for i, p in enumerate(cand)}
+    assert torch.equal(nrm, normal[[row_of[tuple(p.tolist())] for p in xyz]])  # each anchor keeps its own normal
+    # fewer anchors than candidates: a farthest-point subset, no repeats, still 8 × 10 rows
+    few, _ = body_anchors(cand, normal, parts, n_primitives=8, per_primitive=10)
+    assert len({tuple(p.tolist()) for p in few}) == 80
+    assert bool(torch.isin(few, cand).all())
+    # more anchors than candidates: all are used, each twice; a part short of points lends to the nearest others
+    xyz2, _ = body_anchors(cand[:120], normal[:120], parts, n_primitives=8, per_primitive=30)
+    counts = torch.unique(xyz2, dim=0, return_counts=True)[1]
+    assert counts.numel() == 120 and bool((counts == 2).all())

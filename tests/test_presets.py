@@ -92,6 +92,7 @@ def test_official_preset_is_the_released_config() -> None:
     m = cfg.get_model_config()
     assert m.local_encoder.out_dim == 128 and m.decoder.in_dim == 128 + 3 + 3 + 64 + 64  # dim_pose_code 128
     assert m.generator.n_primitives == 8 and m.part_encoder.n_parts == 4  # n_primitives; the 4 leg parts
+    assert m.generator.anchor == "box"  # sparenet: absolute coordinates, no template (issue 21 §3's "body" is ours)
     assert parameter_counts(m)["total"] == 10_826_644  # the paper's 10.83 M (efficiency table)
 
 

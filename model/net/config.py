@@ -37,6 +37,7 @@ OPTION_VALUES: dict[str, tuple[str, ...]] = {
     "condition_sampling": ("pool", "first", "uv"),
 }
 GLOBAL_NORMS = ("batch", "group", "none")
+GENERATOR_ANCHORS = ("box", "body")
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,13 @@ class PartEncoderConfig:
 @dataclass(frozen=True)
 class GeneratorConfig:
     """SpareNet-style folding generator: `n_primitives` grids of `grid` = (rows, cols) points folded by per-primitive
-    decoders 2 → b → b//2 → b//4 → 6 (b = `bottleneck`) with AdaIN from the part style; xyz = centre + scale · tanh."""
+    decoders 2 → b → b//2 → b//4 → 6 (b = `bottleneck`) with AdaIN from the part style.
+
+    anchor: "box" (official): xyz = xyz_centre + xyz_scale · tanh(·), absolute posed coordinates, so the untrained
+    cloud is a blob around the centre; "body" (an `ours` option for issue 21 §3): xyz = a_j + xyz_scale · tanh(·) and
+    normal = normalise(n_j + tanh(·)) with (a_j, n_j) fixed canonical loose-region body points and normals, the output
+    layer zero-initialised, so training starts with every generated point on the body like the deformed ones. Still
+    no LBS: the anchors do not move with the pose."""
 
     n_primitives: int = 8
     grid: tuple[int, int] = (32, 64)
@@ -132,6 +139,7 @@ class GeneratorConfig:
     se_reduction: int = 16
     xyz_scale: float = 1.0
     xyz_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    anchor: str = "box"
 
     @property
     def points_per_primitive(self) -> int:
@@ -280,6 +288,8 @@ class ModelConfig:
             problems.append(
                 f"part_encoder.global_norm: {self.part_encoder.global_norm!r} is not one of {', '.join(GLOBAL_NORMS)}"
             )
+        if self.generator.anchor not in GENERATOR_ANCHORS:
+            problems.append(f"generator.anchor: {self.generator.anchor!r} is not one of {', '.join(GENERATOR_ANCHORS)}")
         if problems:
             raise FreeclothError(f"model config '{self.name}': " + "; ".join(problems))
         return self

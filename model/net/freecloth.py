@@ -46,7 +46,7 @@ from model.net.condition import FLIP_SWAP, condition_rows, flip_condition, gathe
 from model.net.config import ModelConfig, count_parameters
 from model.net.decoder import PoseDecoder
 from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder
-from model.net.generator import FoldingGenerator
+from model.net.generator import FoldingGenerator, body_anchors
 from model.net.subject import BRANCH_NAMES, DEFORMED, GENERATED, UNCLOTHED, SubjectConstants
 from model.net.surface import bary_interpolate, blend_transforms, mesh_vertex_normals, rotate_normals
 from pipeline.body.geometry import face_normals
@@ -168,7 +168,7 @@ class FreeCloth(nn.Module):
         self.n_condition_sets = 0
         # a cut map without a generated region (a tight outfit) needs no generator
         if not deform_only and idx_g.numel() > 0:
-            self._build_generator(config, consts, buf)
+            self._build_generator(config, consts, buf, bp_normal[idx_g])
         n_gen = config.generator.n_points if self.generator is not None else 0
         self.n_generated = n_gen
         branch = torch.cat(
@@ -181,8 +181,9 @@ class FreeCloth(nn.Module):
         buf("branch", branch)
         buf("flip_swap", torch.tensor(FLIP_SWAP, dtype=torch.long))
 
-    def _build_generator(self, config: ModelConfig, consts: SubjectConstants, buf: Any) -> None:
-        """The part encoder (grouping of every condition sample set stored) and the folding generator."""
+    def _build_generator(self, config: ModelConfig, consts: SubjectConstants, buf: Any, loose_normal: Tensor) -> None:
+        """The part encoder (grouping of every condition sample set stored) and the folding generator (anchored on the
+        generated region's canonical body points and their normals `loose_normal` (N_gr, 3) with anchor "body")."""
         face, bary = consts.condition_sets(config.condition_sampling)  # (K, P, L), (K, P, L, 3)
         k, p, n_leg = face.shape
         if config.part_encoder.n_parts != p:
@@ -204,6 +205,16 @@ class FreeCloth(nn.Module):
         self.part_encoder = PartPoseEncoder(config.part_encoder)
         self.part_encoder.build_topology(canonical.reshape(k * p, n_leg, 3))
         self.generator = FoldingGenerator(config.generator)
+        if config.generator.anchor == "body":
+            gen = config.generator
+            ax, an = body_anchors(
+                consts.bp_canonical[self.idx_generated_region],
+                loose_normal,
+                canonical[0],
+                gen.n_primitives,
+                gen.points_per_primitive,
+            )
+            self.generator.set_anchors(ax, an)
 
     # ------------------------------------------------------------------------------------------------ bookkeeping
 

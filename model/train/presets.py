@@ -46,6 +46,7 @@ ITEMS: tuple[Item, ...] = (
     Item("N_g, long dress", lambda c, m: _n_gen(c, "longdress"), "supp.: 32768", "num_points: 16384, set per run"),
     Item("N_g, skirt / dress", lambda c, m: _n_gen(c, "skirt"), "supp.: 16384", "generator.num_points"),
     Item("local pose code M_p", lambda c, m: m.local_encoder.out_dim, "supp.: M_p = 256", "dim_pose_code 128"),
+    Item("generator anchor", lambda c, m: m.generator.anchor, "silent", "absolute posed xyz in a tanh box"),
     Item("condition points per part", lambda c, m: "2048 (shards)", "supp.: 2048", "gen_part 2048"),
     Item("condition sampling", lambda c, m: m.condition_sampling, "'uniformly sample'", "re-sampled per item (≈ pool)"),
     Item("condition normals", lambda c, m: m.condition_normals, "silent", "posed face normals"),
