@@ -59,6 +59,7 @@ bench: install
 	$(BIN)/python benchmarks/train_step.py
 	$(BIN)/python benchmarks/view.py
 	$(BIN)/python benchmarks/timings.py
+	$(BIN)/python benchmarks/startup.py
 
 fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds, sim-longdress (CPU, ~2 h 20 min)
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml --settled

@@ -11,17 +11,42 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from typer.core import TyperGroup
 
+
+class HelpGroup(TyperGroup):
+    """Click's plain help, not typer's rich panels: rich's help formatter imports rich.markdown, markdown_it and
+    pygments, which cost more than the rest of `freecloth --help` (issue 23). The commands list gives each command's
+    whole first sentence, wrapped, where click would cut it with "..." at the line's end."""
+
+    def format_commands(self, ctx: Any, formatter: Any) -> None:
+        rows = []
+        for name in self.list_commands(ctx):
+            cmd = self.get_command(ctx, name)
+            if cmd is not None and not cmd.hidden:
+                rows.append((name, cmd.get_short_help_str(limit=10_000)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+# Both settings go to every Typer: rich_markup_mode=None keeps rich out of --help (with HelpGroup's listing), and
+# max_content_width lets the help use a terminal up to 120 columns wide (click's default stops at 80).
+PLAIN_HELP: dict[str, Any] = {"cls": HelpGroup, "rich_markup_mode": None}
 app = typer.Typer(
     name="freecloth",
     help="FreeCloth: clothed-human captures -> clothing-cut maps -> Parquet point shards -> the FreeCloth model.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"max_content_width": 120},
+    **PLAIN_HELP,
 )
-preprocess_app = typer.Typer(help="Run the preprocessing DAG.", no_args_is_help=True)
+preprocess_app = typer.Typer(help="Run the preprocessing DAG.", no_args_is_help=True, **PLAIN_HELP)
 app.add_typer(preprocess_app, name="preprocess")
-sam_app = typer.Typer(help="Segment Anything: turn a checkpoint into the ONNX files the segment stage reads.")
+sam_app = typer.Typer(
+    help="Segment Anything: turn a checkpoint into the ONNX files the segment stage reads.", **PLAIN_HELP
+)
 app.add_typer(sam_app, name="sam", no_args_is_help=True)
 
 
@@ -523,6 +548,9 @@ def main() -> None:
     except typer.TyperException as e:  # usage: an unknown option, a bad type or range
         if STATE.debug:
             raise
+        if type(e).__name__ == "NoArgsIsHelpError":  # `freecloth` or a group alone: its help, as --help prints it
+            print(e.format_message())
+            sys.exit(2)
         print(f"error: {short_line(getattr(e, 'format_message', e.__str__)())}", file=sys.stderr)
         sys.exit(getattr(e, "exit_code", 2))
     except typer.Abort:

@@ -6,7 +6,9 @@ imports (``python -X importtime``, cumulative).
 
 The preprocess run is run once first (cold: it builds what is missing; that run is not timed). Goals (issue 23, an
 idle 2-core machine): warm run <= 0.4 s wall, --help <= 0.2 s. Beside other work the wall times are inflated; the CPU
-seconds are the steadier figure.
+seconds are the steadier figure. A first row times the bare interpreter (``python -c pass``: the floor under both);
+each row names the HEAVY packages it imports and its heaviest outermost imports (``-X importtime``, cumulative ms of
+one run).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # Modules whose import alone costs a visible share of a warm run; any of them on the warm path is a regression.
 HEAVY = ("numpy", "scipy", "cv2", "torch", "trimesh", "pyarrow", "anny", "warp", "rich", "yaml", "pydantic", "typer")
+HEAVY_HELP = ("markdown_it", "pygments")  # what typer's rich help formatter pulls in (cli.py's HelpGroup avoids it)
 
 
 def timed(cmd: list[str], env: dict[str, str]) -> tuple[float, float]:
@@ -37,24 +40,36 @@ def timed(cmd: list[str], env: dict[str, str]) -> tuple[float, float]:
     return wall, usage.ru_utime + usage.ru_stime
 
 
-def heavy_imports(cmd: list[str], env: dict[str, str]) -> list[tuple[str, float]]:
-    """(package, import ms) of the HEAVY packages the command imports, largest first: the cumulative times of each
-    package's outermost imports (``-X importtime`` prints a module after what it imports, one indent deeper)."""
+def import_times(cmd: list[str], env: dict[str, str]) -> list[tuple[int, str, float]]:
+    """(depth, module, cumulative import ms) of every import of cmd, in ``-X importtime``'s order (a module after what
+    it imports, one indent deeper; depth 0: imported by the command itself)."""
     out = subprocess.run([sys.executable, "-X", "importtime", *cmd[1:]], cwd=ROOT, env=env, capture_output=True)
     rows = []
     for line in out.stderr.decode().splitlines():
-        m = re.match(r"import time:\s+\d+ \|\s+(\d+) \|( *)(\S+)", line)
+        m = re.match(r"import time:\s+\d+ \|\s+(\d+) \| ( *)(\S+)", line)
         if m:
-            rows.append((len(m.group(2)), m.group(3).split(".")[0], int(m.group(1)) / 1000))
+            rows.append((len(m.group(2)) // 2, m.group(3), int(m.group(1)) / 1000))
+    return rows
+
+
+def heavy_imports(rows: list[tuple[int, str, float]]) -> list[tuple[str, float]]:
+    """(package, import ms) of the HEAVY packages among rows, largest first: the cumulative times of each package's
+    outermost imports."""
     found: dict[str, float] = {}
     enclosing: list[tuple[int, str]] = []  # the imports that contain the current one, walking backwards
-    for indent, pkg, ms in reversed(rows):
-        while enclosing and enclosing[-1][0] >= indent:
+    for depth, module, ms in reversed(rows):
+        pkg = module.split(".")[0]
+        while enclosing and enclosing[-1][0] >= depth:
             enclosing.pop()
-        if pkg in HEAVY and all(p != pkg for _, p in enclosing):
+        if pkg in HEAVY + HEAVY_HELP and all(p != pkg for _, p in enclosing):
             found[pkg] = found.get(pkg, 0.0) + ms
-        enclosing.append((indent, pkg))
+        enclosing.append((depth, pkg))
     return sorted(found.items(), key=lambda kv: -kv[1])
+
+
+def top_imports(rows: list[tuple[int, str, float]], n: int = 5) -> list[tuple[str, float]]:
+    """The n heaviest imports made at depth 0 or 1 (the command's own and what they import first), cumulative ms."""
+    return sorted(((m, ms) for d, m, ms in rows if d <= 1), key=lambda kv: -kv[1])[:n]
 
 
 def main() -> None:
@@ -67,16 +82,20 @@ def main() -> None:
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     cache = ["--cache-dir", args.cache_dir] if args.cache_dir else []
     commands = {
+        "python -c pass": [sys.executable, "-c", "pass"],
         "warm preprocess": [sys.executable, "-m", "cli", "-q", *cache, "preprocess", "subject", args.subject],
         "--help": [sys.executable, "-m", "cli", "--help"],
     }
     subprocess.run(commands["warm preprocess"], cwd=ROOT, env=env, check=True, stdout=subprocess.DEVNULL)  # cold
     for name, cmd in commands.items():
         walls, cpus = zip(*(timed(cmd, env) for _ in range(args.runs)), strict=True)
-        heavy = ", ".join(f"{m} {ms:.0f} ms" for m, ms in heavy_imports(cmd, env)) or "none"
+        rows = import_times(cmd, env)
+        heavy = ", ".join(f"{m} {ms:.0f} ms" for m, ms in heavy_imports(rows)) or "none"
+        top = ", ".join(f"{m} {ms:.0f} ms" for m, ms in top_imports(rows)) or "none"
         print(
             f"{name:16s} wall {statistics.median(walls):.3f} s  cpu {statistics.median(cpus):.3f} s"
-            f"  (median of {args.runs})  imports: {heavy}"
+            f"  (median of {args.runs}; cpu min {min(cpus):.3f} max {max(cpus):.3f})\n"
+            f"{'':16s} heavy packages: {heavy}\n{'':16s} heaviest imports: {top}"
         )
 
 

@@ -88,6 +88,31 @@ def test_help_lists_commands(tmp_path: Path) -> None:
         assert c in r.stdout
 
 
+def test_help_is_light_and_lists_each_commands_first_sentence(tmp_path: Path) -> None:
+    """--help is click's plain help (typer's rich formatter imports rich.markdown and pygments, more than the rest of
+    the help costs: issue 23), and its commands list still gives each command's whole first sentence."""
+    import cli as cli_module
+
+    code = (
+        "import sys\nsys.argv = ['freecloth', '--help']\nimport cli\ntry:\n    cli.main()\nexcept SystemExit:\n"
+        "    pass\nprint(sorted(m for m in ('rich', 'markdown_it', 'pygments') if m in sys.modules))"
+    )
+    env = dict(os.environ, FREECLOTH_CACHE=str(tmp_path), COLUMNS="100")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env, check=True)
+    *lines, loaded = r.stdout.strip().splitlines()
+    assert loaded == "[]", f"--help imports {loaded}"
+    listing = "".join("".join(lines).split())  # the list wraps at the terminal's width (and at hyphens)
+    for info in cli_module.app.registered_commands:
+        words = (info.callback.__doc__ or "").split()
+        first = next(i for i, w in enumerate(words) if w.endswith("."))
+        assert "".join(words[: first + 1]) in listing, info.name or info.callback.__name__
+
+
+def test_group_alone_prints_its_help_exit_2(tmp_path: Path) -> None:
+    r = cli("preprocess", cache=tmp_path)
+    assert r.returncode == 2 and r.stderr == "" and "Usage:" in r.stdout and "subject" in r.stdout
+
+
 def test_every_command_has_help(tmp_path: Path) -> None:
     for c in (["preprocess", "subject"], ["cutmap"], ["train"], ["eval"], ["inspect"], ["subjects"]):
         r = cli(*c, "--help", cache=tmp_path)
