@@ -40,7 +40,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="anny-model-data.") as tmp:
         os.environ["ANNY_CACHE_DIR"] = str(Path(tmp) / "anny")  # read when anny is first imported: nothing reused
         from pipeline.body import anny as body_anny
-        from pipeline.engine.io import atomic_write_bytes
+        from pipeline.io import atomic_write_bytes
 
         path = body_anny.model_data_path(Path(tmp) / "freecloth")
         path.parent.mkdir(parents=True)

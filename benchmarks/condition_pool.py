@@ -56,7 +56,7 @@ def main() -> None:
     from fidelity import cache_root, shards_of
 
     from pipeline.engine.cache import Cache
-    from pipeline.engine.io import load_npz
+    from pipeline.io import load_npz
 
     shards = shards_of(args.subject, Cache(cache_root()))
     consts = SubjectConstants.load(shards)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from pipeline.engine.io import save_png
+from pipeline.io import save_png
 
 # (step, mean, std or None) per curve point
 Curve = Sequence[tuple[int, float, float | None]]

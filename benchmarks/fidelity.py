@@ -59,8 +59,8 @@ from model.eval.report import protocol_names, summary
 from model.train.checkpoints import CHECKPOINT, load_checkpoint
 from model.train.config import RESUME_MUTABLE, TrainConfig, load_config_file
 from model.train.loop import train
-from pipeline.engine.io import atomic_write_text, read_json, write_json
 from pipeline.errors import FreeclothError
+from pipeline.io import atomic_write_text, read_json, write_json
 
 HERE = Path(__file__).resolve().parent
 

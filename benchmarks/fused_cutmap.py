@@ -24,7 +24,7 @@ import numpy as np
 from pipeline.body.anny import default_cache_dir
 from pipeline.body.arrays import build_body_arrays
 from pipeline.body.model import load_body_model
-from pipeline.engine.io import save_png
+from pipeline.io import save_png
 from pipeline.params import ScanSpec
 from pipeline.sources.demo.scan import build_frame
 from pipeline.stages.cutmap import CutmapParams, compute_cutmap, cutmap_accuracy

@@ -67,7 +67,7 @@ from model.train.data import (
 from pipeline.body.parts import LEG_PARTS, face_parts
 from pipeline.dag import PIPELINE
 from pipeline.engine.cache import Cache
-from pipeline.engine.io import load_npz
+from pipeline.io import load_npz
 from pipeline.subject import find_subject
 
 KEYS = ("body_verts", "transf", "body_pc", "gen_cond_pc", "clothed_pc", "clothed_nml")

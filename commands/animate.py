@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.engine.io import read_json, save_png, write_json
 from pipeline.errors import FreeclothError
+from pipeline.io import read_json, save_png, write_json
 
 ANIMATE_JSON = "animate.json"
 TIMINGS_JSON = "timings.json"
@@ -294,7 +294,7 @@ class _HtmlRecorder:
         self.frames += 1
 
     def save(self, path: Path) -> None:
-        from pipeline.engine.io import atomic_write_text
+        from pipeline.io import atomic_write_text
 
         if self.frames > 1:
             self.rec.insert_sleep(1.0 / self.fps)

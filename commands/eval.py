@@ -18,8 +18,8 @@ from model.eval.protocol import evaluate_run
 from model.eval.protocols import parse_protocols
 from model.eval.report import compare_markdown, metrics_markdown
 from model.train.checkpoints import CHECKPOINT
-from pipeline.engine.io import atomic_write_text
 from pipeline.errors import FreeclothError
+from pipeline.io import atomic_write_text
 
 
 def _emit(console: Any | None, text: str) -> None:

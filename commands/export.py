@@ -36,10 +36,10 @@ from typing import Any
 import yaml
 
 from pipeline.engine.cache import MANIFEST, Artifact, Cache
-from pipeline.engine.io import atomic_write_text, fsync_dir
 from pipeline.engine.owned import dead_writer, foreign, names_line, tree
 from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import ArtifactError, FreeclothError, interrupt_note
+from pipeline.io import atomic_write_text, fsync_dir
 from pipeline.sources.registry import source_of
 
 CHECKSUMS = "SHA256SUMS"

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.engine.cache import Artifact
-from pipeline.engine.io import save_png
+from pipeline.io import save_png
 
 # the image each stage writes into its artifact
 STAGE_PREVIEW = {
@@ -37,7 +37,7 @@ def _make(art: Artifact) -> np.ndarray:
         return shards_preview(art.path)
     pngs = sorted(art.path.rglob("*.png"))
     if pngs:
-        from pipeline.engine.io import load_png
+        from pipeline.io import load_png
 
         return load_png(pngs[0])
     img = np.full((64, 256, 3), 255, np.uint8)

@@ -353,8 +353,8 @@ def claim_run_dir(run_dir: Path, subject: str, run_name: str) -> tuple[bool, boo
     was created, the marker was written now)."""
     import json
 
-    from pipeline.engine.io import atomic_write_text
     from pipeline.engine.owned import names_line
+    from pipeline.io import atomic_write_text
 
     if (run_dir.exists() or run_dir.is_symlink()) and not run_dir.is_dir():
         raise FreeclothError(f"{run_dir}: exists and is not a folder; choose another --run-dir")

@@ -34,8 +34,8 @@ from commands.view_data import (
     layer_offsets,
     next_in_sequence,
 )
-from pipeline.engine.io import atomic_write_text
-from pipeline.engine.progress import counted_progress
+from pipeline.io import atomic_write_text
+from pipeline.progress import counted_progress
 from pipeline.readers import LABEL_COLORS
 
 HOST = "127.0.0.1"

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.engine.io import load_npz, read_json
 from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.io import load_npz, read_json
 from pipeline.stages.cutmap import LABEL_COLORS, LABEL_NAMES
 from pipeline.stages.frames import frame_path
 from pipeline.stages.shards_format import (

@@ -15,8 +15,8 @@ from typing import Any
 import yaml
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from pipeline.engine.io import DuplicateKeyError, load_yaml
 from pipeline.errors import FreeclothError, ManifestError, validation_msg
+from pipeline.io import DuplicateKeyError, load_yaml
 from pipeline.params import (
     BodySpec,
     CutmapParams,

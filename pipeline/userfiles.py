@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.engine.io import NPY_ERRORS
 from pipeline.errors import FreeclothError
+from pipeline.io import NPY_ERRORS
 
 
 def _one_line(e: BaseException) -> str:

@@ -19,8 +19,8 @@ from model.train.checkpoints import load_model
 from model.train.config import TrainConfig
 from model.train.data import FrameDataset
 from model.train.loop import train
-from pipeline.engine.io import load_npz, load_png, read_json
 from pipeline.errors import FreeclothError
+from pipeline.io import load_npz, load_png, read_json
 from pipeline.sources.motion import RANDOM_KEY_EVERY, WALK_CYCLE_FRAMES, generated_motion, read_pose_file
 from pipeline.stages.frames import frame_path
 

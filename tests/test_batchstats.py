@@ -83,7 +83,7 @@ def test_train_command_warns_before_training_at_a_small_batch(demo_shards: Any, 
     from test_train import _Cache, _fake_dag
 
     from commands.train import train_command
-    from pipeline.engine.io import write_json
+    from pipeline.io import write_json
 
     for batch, warned in ((2, True), (8, False)):
         cfg_file = tmp_path / f"b{batch}.json"

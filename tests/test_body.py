@@ -22,8 +22,8 @@ from pipeline.body.anny import (
 from pipeline.body.arrays import BODY_KEYS, build_body_arrays, load_body_arrays
 from pipeline.body.model import BodyModel, PosedBody, load_body_model
 from pipeline.body.parts import LEG_PARTS, NO_SEGMENT, UNCLOTHED_PARTS, Part, parts_png
-from pipeline.engine.io import load_png, npz_bytes, save_npz
 from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.io import load_png, npz_bytes, save_npz
 
 
 def _random_poses(body: AnnyBody, n: int, seed: int, scale: float = 0.3) -> np.ndarray:

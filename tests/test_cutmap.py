@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part
-from pipeline.engine.io import load_png, save_npz, save_png
 from pipeline.errors import FreeclothError
+from pipeline.io import load_png, save_npz, save_png
 from pipeline.sources.synthetic import synthetic_scene
 from pipeline.stages.cutmap import (
     DEFORMED,

@@ -38,8 +38,8 @@ from model.train.checkpoints import CHECKPOINT, load_checkpoint, save_checkpoint
 from model.train.config import TrainConfig
 from model.train.data import FrameDataset
 from model.train.loop import train
-from pipeline.engine.io import load_png
 from pipeline.errors import FreeclothError
+from pipeline.io import load_png
 
 RES = 128
 VIEWS2 = ("front", "back")

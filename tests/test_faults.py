@@ -3,7 +3,7 @@
 holds (file hashes; manifests up to their timestamps) and nothing half-written.
 
 The full disk is real where a user + mount namespace can be made (a small tmpfs, `unshare -Urm`); everywhere a
-write wrapper raises ENOSPC inside the atomic writer (`pipeline.engine.io`), part-way through a file.
+write wrapper raises ENOSPC inside the atomic writer (`pipeline.io`), part-way through a file.
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def test_two_concurrent_preprocess_runs(fresh, demo_pipeline) -> None:
 WRAPPER = textwrap.dedent(
     """
     import errno, os, sys
-    import pipeline.engine.io as io_mod
+    import pipeline.io as io_mod
 
     left = [int(os.environ["FREECLOTH_TEST_DISK_BYTES"])]
 
@@ -140,7 +140,7 @@ WRAPPER = textwrap.dedent(
         def __exit__(self, *exc):
             self.f.close()
 
-    class Os:  # os for pipeline.engine.io only
+    class Os:  # os for pipeline.io only
         def __getattr__(self, k):
             return getattr(os, k)
         def fdopen(self, *a, **k):
@@ -260,7 +260,7 @@ def test_anny_model_data_is_written_deterministically(tmp_path: Path) -> None:
 def test_atomic_write_on_a_full_disk_names_the_file_and_leaves_nothing(tmp_path: Path, monkeypatch) -> None:
     import errno
 
-    import pipeline.engine.io as io_mod
+    import pipeline.io as io_mod
 
     class Full:
         def __init__(self, f) -> None:

@@ -24,8 +24,8 @@ from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
 from pipeline.body.geometry import sample_surface, vertex_normals
 from pipeline.body.parts import LEG_PARTS, UNCLOTHED_PARTS, Part, point_parts
 from pipeline.body.points import interpolate, point_normals, point_transforms, rasterize_uv
-from pipeline.engine.io import save_npz, write_json
 from pipeline.errors import ArtifactError
+from pipeline.io import save_npz, write_json
 from pipeline.stages.shards import leg_condition_ids, leg_condition_pool, write_split
 
 SYNTH_SUBJECT = "synthetic-skirt"

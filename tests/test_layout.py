@@ -83,12 +83,13 @@ def test_engine_imports_no_stage() -> None:
         assert not bad, f"{p.name} imports {bad}"
 
 
-# What the model may import of preprocessing: errors, the readers, atomic I/O and the body layer's public helpers.
+# What the model may import of preprocessing: the ground floor (errors, atomic I/O, the progress bar), the readers
+# and the body layer's public helpers.
 MODEL_MAY_IMPORT = {
     "pipeline.errors",
+    "pipeline.io",
+    "pipeline.progress",
     "pipeline.readers",
-    "pipeline.engine.io",
-    "pipeline.engine.progress",  # the shared progress bar, no preprocessing
     "pipeline.body.parts",
     "pipeline.body.sdf",
     "pipeline.body.geometry",
@@ -100,6 +101,26 @@ def test_model_reaches_preprocessing_only_through_its_public_surface() -> None:
     for p in (ROOT / "model").rglob("*.py"):
         bad = {m for m in _imports(p) if m.startswith("pipeline") and m not in MODEL_MAY_IMPORT}
         assert not bad, f"{p.relative_to(ROOT)} imports {bad}"
+
+
+def test_model_imports_nothing_from_the_engine() -> None:
+    """The model is independent of the cache engine: it stands on the ground floor (`pipeline.io`,
+    `pipeline.progress`, `pipeline.errors`) and reads artifacts through `pipeline.readers`."""
+    for p in (ROOT / "model").rglob("*.py"):
+        bad = {m for m in _imports(p) if m == "pipeline.engine" or m.startswith("pipeline.engine.")}
+        assert not bad, f"{p.relative_to(ROOT)} imports {bad}"
+        assert "pipeline.engine" not in p.read_text(), f"{p.relative_to(ROOT)} names pipeline.engine"
+
+
+# The ground floor: what every room stands on imports no room (only the stdlib, these and third-party libraries).
+GROUND_FLOOR = ("errors.py", "io.py", "progress.py")
+
+
+def test_ground_floor_imports_no_room() -> None:
+    for name in GROUND_FLOOR:
+        p = ROOT / "pipeline" / name
+        bad = {m for m in _imports(p) if m.startswith("pipeline") and m != "pipeline.errors"}
+        assert not bad, f"pipeline/{name} imports {bad}"
 
 
 def test_dag_declaration_imports_nothing_heavy() -> None:

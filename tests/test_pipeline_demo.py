@@ -16,7 +16,7 @@ from conftest import make_cache, write_small_manifest
 
 from pipeline.dag import PIPELINE
 from pipeline.engine.cache import verify
-from pipeline.engine.io import load_npz
+from pipeline.io import load_npz
 from pipeline.subject import load_subject
 
 ROOT = Path(__file__).resolve().parents[1]

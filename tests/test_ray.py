@@ -22,7 +22,7 @@ from pipeline.dag import PIPELINE  # noqa: E402
 from pipeline.engine.batch import run_subjects  # noqa: E402
 from pipeline.engine.cache import Cache, NullReporter, Pipeline, Stage, StageContext  # noqa: E402
 from pipeline.engine.executors import RayExecutor  # noqa: E402
-from pipeline.engine.io import write_json  # noqa: E402
+from pipeline.io import write_json  # noqa: E402
 from pipeline.subject import load_subject  # noqa: E402
 
 

@@ -18,8 +18,8 @@ from pydantic import BaseModel
 from pipeline.engine.batch import run_subjects
 from pipeline.engine.cache import Cache, NullReporter, Pipeline, Stage, StageContext
 from pipeline.engine.executors import LocalExecutor, TaskFailed, make_executor
-from pipeline.engine.io import write_json
 from pipeline.errors import FreeclothError
+from pipeline.io import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.engine.io import load_npz, save_npz
 from pipeline.errors import FreeclothError
+from pipeline.io import load_npz, save_npz
 from pipeline.stages.render import (
     camera_arrays,
     camera_from_arrays,

@@ -651,7 +651,7 @@ def test_artifact_round_trip_and_preview(world: dict[str, Any], tmp_path: Path) 
     from pipeline.body.arrays import body_points_of, load_body_arrays
     from pipeline.body.parts import parts_image
     from pipeline.body.points import point_transforms
-    from pipeline.engine.io import save_npz
+    from pipeline.io import save_npz
 
     assert np.isclose(np.linalg.det(A), 1.0) and np.allclose(A @ A.T, np.eye(3))
     arrays = resynth_body_arrays(world["root"], SUBJECT, world["assets"], world["model_dir"], resolution=RES)

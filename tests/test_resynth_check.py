@@ -167,7 +167,7 @@ def test_keys_follow_the_content_of_what_is_read(fakes: dict[str, Any], tmp_path
     from pipeline.dag import PIPELINE
     from pipeline.engine.cache import Cache
     from pipeline.engine.filehash import use_hash_memo
-    from pipeline.engine.io import load_npz
+    from pipeline.io import load_npz
 
     root, assets = write_freecloth_layout(fakes, tmp_path)
     md = fakes["model_dir"]

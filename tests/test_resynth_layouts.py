@@ -299,7 +299,7 @@ def test_part_rule_in_the_body_artifact(fakes: dict[str, Any], tmp_path: Path) -
 def test_cutmap_source_official_by_default(fakes: dict[str, Any], tmp_path: Path) -> None:
     from pipeline.dag import PIPELINE
     from pipeline.engine.cache import Cache
-    from pipeline.engine.io import load_npz
+    from pipeline.io import load_npz
     from pipeline.stages.cutmap import cutmap_accuracy
 
     root, assets = write_freecloth_layout(fakes, tmp_path)

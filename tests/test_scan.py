@@ -11,7 +11,7 @@ from pipeline.body.arrays import build_body_arrays
 from pipeline.body.geometry import barycentric_interpolate, face_areas
 from pipeline.body.parts import UNCLOTHED_PARTS, Part
 from pipeline.body.sdf import signed_distance
-from pipeline.engine.io import npz_bytes
+from pipeline.io import npz_bytes
 from pipeline.sources.demo.garments import GarmentSpec, garment_rig
 from pipeline.sources.demo.poses import random_poses, walk_cycle
 from pipeline.sources.demo.scan import (

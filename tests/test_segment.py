@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.engine.io import load_npz, save_npz
 from pipeline.errors import FreeclothError
+from pipeline.io import load_npz, save_npz
 from pipeline.sources.synthetic import synthetic_scene
 from pipeline.stages.render import render_views
 from pipeline.stages.segment import (

@@ -15,8 +15,8 @@ from conftest import make_cache
 
 from pipeline.dag import PIPELINE
 from pipeline.engine.cache import Cache
-from pipeline.engine.io import load_npz, read_json
 from pipeline.errors import FreeclothError
+from pipeline.io import load_npz, read_json
 from pipeline.subject import load_subject
 
 TINY = """

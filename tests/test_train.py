@@ -21,8 +21,8 @@ from model.train.config import TrainConfig
 from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
 from model.train.loop import METRICS, train
 from model.train.schedule import epoch_batches, epoch_order, step_flips
-from pipeline.engine.io import read_json, write_json
 from pipeline.errors import FreeclothError
+from pipeline.io import read_json, write_json
 
 
 @pytest.fixture(scope="session")

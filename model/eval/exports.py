@@ -13,7 +13,7 @@ import numpy as np
 from model.eval.render import RenderResult
 from model.eval.scores import BACKGROUND, Prediction
 from model.net.freecloth import DEFORMED, GENERATED, UNCLOTHED
-from pipeline.engine.io import atomic_write_bytes, save_png
+from pipeline.io import atomic_write_bytes, save_png
 
 __all__ = [
     "BRANCH_COLORS",

@@ -25,8 +25,8 @@ from model.net.freecloth import GENERATED, FreeCloth, SubjectConstants
 from model.train.checkpoints import CHECKPOINT, load_checkpoint, load_model
 from model.train.config import resolve_device
 from model.train.data import FrameDataset
-from pipeline.engine.io import read_json
 from pipeline.errors import FreeclothError
+from pipeline.io import read_json
 from pipeline.readers import shards_source, source_camera
 
 __all__ = [

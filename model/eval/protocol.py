@@ -88,8 +88,8 @@ from model.eval.scores import (
     with_units,
 )
 from model.net.freecloth import BRANCH_NAMES
-from pipeline.engine.io import atomic_write_text, write_json
-from pipeline.engine.progress import counted_progress
+from pipeline.io import atomic_write_text, write_json
+from pipeline.progress import counted_progress
 from pipeline.readers import gt_scan_mesh_loader
 
 __all__ = ["METRICS_JSON", "METRICS_MD", "TIMINGS_JSON", "evaluate_run"]

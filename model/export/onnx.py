@@ -32,8 +32,8 @@ import torch
 from torch import Tensor, nn
 
 from model.net.freecloth import FreeCloth
-from pipeline.engine.io import atomic_write_bytes
 from pipeline.errors import FreeclothError
+from pipeline.io import atomic_write_bytes
 
 __all__ = [
     "DEFAULT_OPSET",

@@ -20,8 +20,8 @@ import torch
 
 from model.net.freecloth import FreeCloth, SubjectConstants
 from model.train.config import TrainConfig
-from pipeline.engine.io import read_json
 from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.io import read_json
 
 __all__ = [
     "CHECKPOINT",

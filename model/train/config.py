@@ -28,8 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model.net.config import ModelConfig, model_config
 from model.train.losses import LossWeights
-from pipeline.engine.io import DuplicateKeyError, load_yaml
 from pipeline.errors import FreeclothError, one_line, validation_msg
+from pipeline.io import DuplicateKeyError, load_yaml
 
 __all__ = [
     "ABLATIONS",

@@ -22,8 +22,8 @@ import scipy.sparse
 import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
-from pipeline.engine.io import load_npz
 from pipeline.errors import ArtifactError
+from pipeline.io import load_npz
 from pipeline.readers import check_schema, open_shard, read_frames_index, read_row_group, values_of
 
 # Everything a shard holds; TRAIN_COLUMNS is what the model needs per frame (body-point transforms and positions are

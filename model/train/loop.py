@@ -58,8 +58,8 @@ from model.train.data import (
 )
 from model.train.losses import WEIGHTED_TERMS, LossWeights, compute_losses
 from model.train.schedule import EpochBatchSampler, epoch_batches, epoch_order, step_flips
-from pipeline.engine.io import write_json
 from pipeline.errors import FreeclothError, interrupt, interrupt_note
+from pipeline.io import write_json
 
 METRICS = "metrics.jsonl"
 RUN_CONFIG = "config.json"

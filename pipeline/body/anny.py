@@ -161,7 +161,7 @@ def _unpack_shipped(path: Path, say: Callable[[str], None]) -> bool:
     import hashlib
     import lzma
 
-    from pipeline.engine.io import atomic_write_bytes
+    from pipeline.io import atomic_write_bytes
 
     version = anny_version()
     build = f"building it once with anny's builder (~5 min of CPU on one core; cached as {path})"
@@ -203,7 +203,7 @@ def save_model_data(data: Any, path: Path) -> None:
     """Write anny's ModelData deterministically and atomically: anny's own writer (safetensors) emits the header's
     metadata map in a random order per process, so the header is re-serialised with sorted keys (the tensor bytes
     and their offsets are untouched) and the file goes through `atomic_write_bytes` (temp, fsync, rename)."""
-    from pipeline.engine.io import atomic_write_bytes
+    from pipeline.io import atomic_write_bytes
 
     with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.name}.") as d:
         raw = Path(d) / "model.safetensors"

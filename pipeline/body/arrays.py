@@ -1,6 +1,6 @@
 """The `body` stage's arrays: canonical body, UV layout, parts and body points, computed once per body model.
 
-`build_body_arrays` is pure (a body model in, arrays out); the DAG stage writes them with `pipeline.engine.io.save_npz`
+`build_body_arrays` is pure (a body model in, arrays out); the DAG stage writes them with `pipeline.io.save_npz`
 and
 `load_body_arrays` reads them back, checking every key.
 """
@@ -15,8 +15,8 @@ from pipeline.body.geometry import vertex_normals
 from pipeline.body.model import BodyModel
 from pipeline.body.parts import point_parts
 from pipeline.body.points import BodyPoints, NormalKind, interpolate, point_normals, rasterize_uv
-from pipeline.engine.io import load_npz
 from pipeline.errors import ArtifactError
+from pipeline.io import load_npz
 
 BODY_ARRAYS: dict[str, tuple[np.dtype, int]] = {
     # name: (dtype, ndim)

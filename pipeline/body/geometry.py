@@ -224,7 +224,7 @@ def camera_arrays(camera: OrthoCamera) -> dict[str, np.ndarray]:
     """Camera parameters as arrays (for npz): origin (3,) float32 = world centre of pixel (0, 0) on the ray-origin
     plane; right, down, direction (3,) float32 unit axes of columns, rows and rays; pixel_size () float64 metres;
     size (2,) int32 (H, W); view () unicode; center (2,) float64 (x, z); origin_y () float64.
-    (`pipeline.engine.io.save_npz` stores 0-d arrays as (1,): `camera_from_arrays` accepts both.)"""
+    (`pipeline.io.save_npz` stores 0-d arrays as (1,): `camera_from_arrays` accepts both.)"""
     o = camera.pixel_centers(np.array([0]), np.array([0]))[0]
     sx = 1.0 if camera.view == "front" else -1.0
     return {

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.body.geometry import ortho_camera, ray_cast
 from pipeline.body.points import rasterize_uv
-from pipeline.engine.io import save_png
+from pipeline.io import save_png
 from pipeline.labels import LEG_PARTS, UNCLOTHED_PARTS, Part  # noqa: F401 (the codes live in pipeline.labels)
 
 NO_SEGMENT = 255  # face-segment code of faces the shipped segmentation leaves to the skinning ("body")

@@ -30,7 +30,6 @@ from typing import Any, Protocol, TypeVar
 from pydantic import BaseModel
 
 from pipeline.engine.executors import Executor, LocalExecutor
-from pipeline.engine.io import fsync_dir, sha256_file, write_json
 from pipeline.engine.manifest import ENGINE_VERSION as ENGINE_VERSION  # re-exported, as the store's names below
 from pipeline.engine.manifest import MANIFEST as MANIFEST
 from pipeline.engine.manifest import key_of, seal
@@ -39,6 +38,7 @@ from pipeline.engine.store import Artifact as Artifact  # the store, re-exported
 from pipeline.engine.store import Cache as Cache
 from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import ArtifactError, FreeclothError, interrupt_note
+from pipeline.io import fsync_dir, sha256_file, write_json
 
 T = TypeVar("T")
 R = TypeVar("R")

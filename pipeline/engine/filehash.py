@@ -8,8 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.io import write_json
 from pipeline.errors import FreeclothError
+from pipeline.io import write_json
 
 # Content hashes of user files, remembered per (path, device, inode, size, mtime, ctime): any write changes the
 # ctime, which no user tool can set back, so a remembered hash is the file's content hash; a bare `touch` only costs

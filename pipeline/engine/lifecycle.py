@@ -23,11 +23,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pipeline.engine.cache import Pipeline
-from pipeline.engine.io import fsync_dir, read_json
 from pipeline.engine.manifest import ENGINE_VERSION, MANIFEST
 from pipeline.engine.store import Cache, outside_target, remove_tmp
 from pipeline.engine.tmpnames import tmp_name
 from pipeline.errors import FreeclothError
+from pipeline.io import fsync_dir, read_json
 
 RUNS = "runs"
 RUN_CONFIG = "config.json"  # model.train.loop.RUN_CONFIG: records "shards", the artifact directory a run trained on

@@ -14,8 +14,8 @@ import re
 from pathlib import Path
 from typing import Any, Protocol
 
-from pipeline.engine.io import canonical_json, read_json, sha256_file
 from pipeline.errors import ArtifactError
+from pipeline.io import canonical_json, read_json, sha256_file
 
 ENGINE_VERSION = "2"  # bump when the bytes a stage writes change for the same inputs (e.g. npz level)
 

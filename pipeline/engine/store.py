@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.io import read_json, write_json
 from pipeline.engine.manifest import MANIFEST, read_manifest
 from pipeline.engine.tmpnames import FOREIGN_TMP_STALE_S, HOST, alive, parse_tmp_name, tmp_name
 from pipeline.errors import ArtifactError, FreeclothError
+from pipeline.io import read_json, write_json
 
 
 # -------------------------------------------------------------------------------------------------------- artifacts

@@ -34,8 +34,8 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
-from pipeline.engine.io import NPY_ERRORS
 from pipeline.errors import FreeclothError
+from pipeline.io import NPY_ERRORS
 
 if TYPE_CHECKING:
     from pipeline.body.anny import AnnyBody

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.engine.cache import Artifact, StageContext
-from pipeline.engine.io import save_npz
+from pipeline.io import save_npz
 
 # ------------------------------------------------------------------------------------------------------------ body
 

@@ -26,8 +26,8 @@ from scipy.spatial import cKDTree
 from pipeline.body.geometry import OrthoCamera, barycentric_interpolate, normalize, vertex_normals
 from pipeline.body.parts import UNCLOTHED_PARTS
 from pipeline.engine.cache import StageContext
-from pipeline.engine.io import save_npz, save_png
 from pipeline.errors import FreeclothError
+from pipeline.io import save_npz, save_png
 from pipeline.labels import DEFORMED, GENERATED, LABEL_NAMES, NO_LABEL, UNCLOTHED
 from pipeline.params import CutmapParams
 
@@ -308,7 +308,7 @@ def cutmap_accuracy(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 
 
 def cutmap_arrays(result: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """What the cutmap artifact stores (for `pipeline.engine.io.save_npz`): labels, face_labels, uv_labels, counts."""
+    """What the cutmap artifact stores (for `pipeline.io.save_npz`): labels, face_labels, uv_labels, counts."""
     return {k: np.asarray(result[k]) for k in ("labels", "face_labels", "uv_labels", "counts")}
 
 

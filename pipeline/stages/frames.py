@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.engine.cache import Artifact, StageContext
-from pipeline.engine.io import atomic_write_bytes, load_npz, npz_bytes, read_json, save_npz, save_png, write_json
+from pipeline.io import atomic_write_bytes, load_npz, npz_bytes, read_json, save_npz, save_png, write_json
 
 # ---------------------------------------------------------------------------------------------------------- frames
 

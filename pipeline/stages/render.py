@@ -34,8 +34,8 @@ from pipeline.body.geometry import (  # the camera helpers live in the body laye
     vertex_normals,
 )
 from pipeline.engine.cache import Artifact, StageContext
-from pipeline.engine.io import load_npz, save_npz, save_png
 from pipeline.errors import FreeclothError
+from pipeline.io import load_npz, save_npz, save_png
 
 VIEWS = ORTHO_VIEWS
 DEFAULT_MARGIN = 0.05
@@ -191,7 +191,7 @@ def view_image(view: Mapping[str, Any], camera_space: bool = True) -> np.ndarray
 
 
 def views_to_arrays(views: Mapping[str, Mapping[str, Any]]) -> dict[str, np.ndarray]:
-    """Flatten `render_views` output for `pipeline.engine.io.save_npz`: keys
+    """Flatten `render_views` output for `pipeline.io.save_npz`: keys
     ``{view}_{normal|hit|point|face|bary|depth}`` and ``{view}_camera_{key}`` for the keys of `camera_arrays`."""
     out: dict[str, np.ndarray] = {}
     for name, view in views.items():

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.engine.io import read_json, sha256_file, write_json
 from pipeline.errors import FreeclothError
+from pipeline.io import read_json, sha256_file, write_json
 
 ENCODER_FILE = "encoder.onnx"
 DECODER_FILE = "decoder.onnx"

@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from pipeline.engine.cache import Artifact, StageContext
-from pipeline.engine.io import load_npz, save_npz, save_png
 from pipeline.errors import FreeclothError
+from pipeline.io import load_npz, save_npz, save_png
 from pipeline.params import GeometricParams, SamParams
 from pipeline.stages.segment_geometric import (
     GeometricSegmenter,
@@ -179,7 +179,7 @@ def gt_loose_masks(views: Mapping[str, Mapping[str, Any]], scan_face_label: np.n
 
 
 def masks_to_arrays(masks: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """{view: mask} -> {'{view}_mask': (H, W) bool} for `pipeline.engine.io.save_npz`."""
+    """{view: mask} -> {'{view}_mask': (H, W) bool} for `pipeline.io.save_npz`."""
     return {f"{name}_mask": np.asarray(m, dtype=bool) for name, m in masks.items()}
 
 

@@ -34,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.engine.cache import StageContext
-from pipeline.engine.io import fsync_dir, load_npz, save_npz, write_json
+from pipeline.io import fsync_dir, load_npz, save_npz, write_json
 from pipeline.stages.shards_format import (
     CHECKED_COLUMNS,
     CONTENT_CRC,

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.engine.io import canonical_json, load_npz, save_npz
+from pipeline.io import canonical_json, load_npz, save_npz
 from pipeline.sources.demo.cloth_checks import check_quality, cloth_quality, mesh_edges
 from pipeline.sources.demo.simulate import (
     ClothRest,

@@ -1,4 +1,6 @@
-"""Atomic, deterministic file I/O shared by every stage.
+"""Atomic, deterministic file I/O: the ground floor beside `pipeline.errors`, shared by the engine, the body layer,
+the sources, the stages, the model and the commands (it imports only the stdlib, yaml, `pipeline.errors` and, inside
+the functions that need them, numpy and cv2).
 
 Everything a stage writes goes through here so that (a) nothing half-written is ever visible and (b) the same arrays
 give byte-identical files (npz members carry a fixed timestamp; PNGs carry no time chunk).
