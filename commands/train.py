@@ -14,7 +14,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from model.net.config import SMPLX_N_VERTICES, ModelConfig, parameter_counts
+from model.net.config import SMPLX_N_VERTICES, ModelConfig
+from model.net.counts import MODULES, parameter_counts
 from model.train.checkpoints import CHECKPOINT, load_checkpoint
 from model.train.config import ABLATIONS, PRESET_NAMES, TrainConfig, load_config_file, resolve_device
 from model.train.loop import TrainResult
@@ -24,7 +25,6 @@ SMPLX_N_POINTS = 47911  # SMPL-X body points of the 256² UV map (REFERENCE §1)
 ANNY_N_VERTICES = 13348  # anny "anny-noeyes-notongue" (pipeline.body.anny)
 ANNY_N_POINTS = 40898  # anny body points of the 256² UV raster (pipeline.body.points.rasterize_uv)
 PAPER_PARAMETERS = 10.83e6  # paper, efficiency table
-MODULES = ("local_encoder", "decoder", "part_encoder", "generator")
 
 
 def make_config(
@@ -64,25 +64,16 @@ def make_config(
     return cfg.with_overrides(flags, source="command line") if flags else cfg
 
 
-def _module_counts(counts: dict[str, int], deform_only: bool) -> dict[str, int]:
-    out = {k: counts[k] for k in MODULES}
-    if deform_only:
-        out["part_encoder"] = out["generator"] = 0
-    out["networks"] = sum(out[k] for k in MODULES)
-    out["garment_codes"] = counts["garment_codes"]
-    out["total"] = out["networks"] + out["garment_codes"]
-    return out
-
-
 def parameter_report(cfg: TrainConfig, model: Any, n_points: int) -> dict[str, dict[str, int]]:
     """Parameter counts per module: the built model (the chosen preset at the subject's sizes) and the official
     sizes (whose count is the paper's efficiency table's) at SMPL-X and at anny sizes (same ablation). Keys: column
     name → module → count."""
     paper = ModelConfig.official()
-    smplx = _module_counts(parameter_counts(paper, SMPLX_N_VERTICES), cfg.deform_only)
-    anny = _module_counts(parameter_counts(paper, ANNY_N_VERTICES), cfg.deform_only)
+    rows = (*MODULES, "networks", "garment_codes", "total")
+    smplx = parameter_counts(paper, SMPLX_N_VERTICES, deform_only=cfg.deform_only)
+    anny = parameter_counts(paper, ANNY_N_VERTICES, deform_only=cfg.deform_only)
     own = model.parameter_counts()
-    own = {k: own[k] for k in (*MODULES, "networks", "garment_codes", "total")}
+    smplx, anny, own = ({k: c[k] for k in rows} for c in (smplx, anny, own))
     return {
         f"{cfg.run_name} @ subject (V={model.n_vertices}, N={n_points})": own,
         f"official @ SMPL-X (V={SMPLX_N_VERTICES}, N={SMPLX_N_POINTS})": smplx,

@@ -18,7 +18,8 @@ import pytest
 import torch
 
 from model.net import ops
-from model.net.config import ModelConfig, parameter_counts
+from model.net.config import ModelConfig
+from model.net.counts import parameter_counts
 from model.net.freecloth import DEFORMED, FLIP_SWAP, GENERATED, UNCLOTHED, FreeCloth, SubjectConstants, flip_condition
 from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
 from pipeline.body.geometry import sample_surface, vertex_normals
@@ -433,18 +434,29 @@ def test_predict_fps_to_n_points(synthetic_shards: Path) -> None:
 
 
 def test_parameter_counts_agree_with_the_config(synthetic_shards: Path) -> None:
+    """The built model's counts, the config-only counts (`model.net.counts.parameter_counts`, no subject) and an
+    independent count (the numel of every parameter, grouped by its name's first part) agree, key for key."""
     consts = SubjectConstants.load(synthetic_shards)
-    model = _model(synthetic_shards)
-    counts = model.parameter_counts()
-    ref = parameter_counts(ModelConfig.tiny(), n_vertices=consts.n_vertices)
-    for key in ("local_encoder", "decoder", "part_encoder", "generator", "garment_codes"):
-        assert counts[key] == ref[key], key
-    assert counts["networks"] == ref["total"]
-    assert counts["total"] == sum(p.numel() for p in model.parameters())
-    groups = model.module_groups()
-    assert sum(p.numel() for g in groups.values() for p in g) == counts["total"]
-    # garment codes: N(0, 0.01)
-    assert 0.005 < float(model.local_codes.std()) < 0.02
+    for deform_only in (False, True):
+        model = _model(synthetic_shards, deform_only=deform_only)
+        counts = model.parameter_counts()
+        assert counts == parameter_counts(ModelConfig.tiny(), n_vertices=consts.n_vertices, deform_only=deform_only)
+        by_name: dict[str, int] = {}
+        for name, p in model.named_parameters():
+            top = name.split(".")[0]
+            by_name[top] = by_name.get(top, 0) + p.numel()
+            if name.startswith(("part_encoder.part_net.", "part_encoder.global_net.")):
+                key = "part_pointnet2" if ".part_net." in name else "global_pointnet"
+                by_name[key] = by_name.get(key, 0) + p.numel()
+        codes = by_name.pop("local_codes") + by_name.pop("global_code")
+        assert codes == counts["garment_codes"] == (consts.n_vertices + 1) * model.config.code_dim
+        assert {k: v for k, v in counts.items() if v and k not in ("networks", "garment_codes", "total")} == by_name
+        assert counts["networks"] == sum(
+            by_name[k] for k in ("local_encoder", "decoder", "part_encoder", "generator") if k in by_name
+        )
+        assert counts["total"] == sum(p.numel() for p in model.parameters())
+        groups = model.module_groups()
+        assert sum(p.numel() for g in groups.values() for p in g) == counts["total"]
 
 
 def test_forward_is_gathers_and_mlps_only(synthetic_shards: Path, monkeypatch: pytest.MonkeyPatch) -> None:

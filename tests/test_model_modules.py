@@ -9,7 +9,8 @@ import torch
 from torch import nn
 
 from model.net import ops
-from model.net.config import ModelConfig, count_parameters, model_config, parameter_counts
+from model.net.config import ModelConfig, model_config
+from model.net.counts import count_parameters, parameter_counts
 from model.net.decoder import PoseDecoder
 from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder, compute_topology
 from model.net.generator import FoldingGenerator, make_grid
@@ -52,7 +53,7 @@ def test_paper_parameter_counts_match_the_paper() -> None:
     print("\nparameter counts (paper):", counts)
     print("parameter counts (tiny):", parameter_counts(ModelConfig.tiny()))
     # paper Tab. (efficiency): 10.83 M parameters
-    assert abs(counts["total"] - 10.83e6) < 0.005e6
+    assert abs(counts["networks"] - 10.83e6) < 0.005e6
     assert counts["part_encoder"] == counts["part_pointnet2"] + counts["global_pointnet"]
     # POP decoder, derived from its structure: 4 shared layers, skip layer, two 3-layer heads, 9 BatchNorms
     h, d = cfg.decoder.hidden, cfg.decoder.in_dim
@@ -60,8 +61,9 @@ def test_paper_parameter_counts_match_the_paper() -> None:
     expected = (d * h + h) + 3 * (h * h + h) + ((h + d) * h + h) + 2 * (2 * (h * h + h) + 3 * h + 3) + 9 * 2 * h
     assert counts["decoder"] == expected
     assert counts["garment_codes"] == 10475 * 64 + 64
+    assert counts["total"] == counts["networks"] + counts["garment_codes"]
     tiny = parameter_counts(ModelConfig.tiny())
-    assert tiny["total"] < counts["total"] / 50
+    assert tiny["networks"] < counts["networks"] / 50
 
 
 def test_config_round_trip_and_errors() -> None:
@@ -322,7 +324,7 @@ def test_tiny_model_trains_end_to_end() -> None:
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
-    assert count_parameters(modules) == parameter_counts(cfg)["total"]
+    assert count_parameters(modules) == parameter_counts(cfg)["networks"]
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 from test_freecloth_model import session_synthetic_shards
 
-from model.net.config import ModelConfig, parameter_counts
+from model.net.config import ModelConfig
+from model.net.counts import parameter_counts
 from model.train.checkpoints import build_model, garment_of
 from model.train.config import LossConfig, TrainConfig, generated_points_for
 from model.train.presets import ITEMS, preset_markdown, preset_rows, preset_value
@@ -92,7 +93,7 @@ def test_official_preset_is_the_released_config() -> None:
     m = cfg.get_model_config()
     assert m.local_encoder.out_dim == 128 and m.decoder.in_dim == 128 + 3 + 3 + 64 + 64  # dim_pose_code 128
     assert m.generator.n_primitives == 8 and m.part_encoder.n_parts == 4  # n_primitives; the 4 leg parts
-    assert parameter_counts(m)["total"] == 10_826_644  # the paper's 10.83 M (efficiency table)
+    assert parameter_counts(m)["networks"] == 10_826_644  # the paper's 10.83 M (efficiency table)
 
 
 def test_paper_preset_is_the_papers_text() -> None:

@@ -15,7 +15,8 @@ import torch
 from test_freecloth_model import session_synthetic_shards
 
 from commands.train import make_config, train_command
-from model.net.config import ModelConfig, parameter_counts
+from model.net.config import ModelConfig
+from model.net.counts import parameter_counts
 from model.train.checkpoints import CHECKPOINT, load_checkpoint, load_model
 from model.train.config import TrainConfig
 from model.train.data import TRAIN_COLUMNS, FrameDataset, collate
@@ -215,7 +216,7 @@ def test_dry_run_reports_parameter_counts(small_shards: Path, tmp_path: Path) ->
     assert cols[0].startswith("tiny @ subject") and "SMPL-X" in cols[1] and "anny" in cols[2]
     smplx, anny = report[cols[1]], report[cols[2]]
     paper = parameter_counts(ModelConfig.official())
-    assert smplx["networks"] == paper["total"]
+    assert smplx == {k: paper[k] for k in smplx}
     assert abs(smplx["networks"] / 10.83e6 - 1) <= 0.10 and abs(smplx["total"] / 10.83e6 - 1) <= 0.10
     assert anny["garment_codes"] == 13348 * 64 + 64 and anny["networks"] == smplx["networks"]
     assert report[cols[0]]["total"] < smplx["total"] / 50
@@ -230,6 +231,7 @@ def test_dry_run_reports_parameter_counts(small_shards: Path, tmp_path: Path) ->
         run_dag=_fake_dag(small_shards),
     )
     assert isinstance(deform, dict) and list(deform.values())[1]["generator"] == 0
+    assert list(deform.values())[1]["networks"] == paper["local_encoder"] + paper["decoder"]
 
 
 def test_train_command_trains_and_resumes(small_shards: Path, tmp_path: Path) -> None:

@@ -367,30 +367,3 @@ def model_config(name: str) -> ModelConfig:
     if name not in PRESETS:
         raise FreeclothError(f"model config: unknown preset '{name}' (known: {', '.join(sorted(PRESETS))})")
     return PRESETS[name]()
-
-
-def count_parameters(module: Any) -> int:
-    """Number of scalar parameters of a torch module (buffers excluded)."""
-    return sum(p.numel() for p in module.parameters())
-
-
-def parameter_counts(cfg: ModelConfig, n_vertices: int = SMPLX_N_VERTICES) -> dict[str, int]:
-    """Parameter counts per module of `cfg`: local_encoder, decoder, part_encoder (its part PointNet++ and global
-    PointNet also listed as part_pointnet2 / global_pointnet), generator, total (the four modules) and garment_codes
-    (`n_vertices` local codes + one global code; not in total)."""
-    from model.net.decoder import PoseDecoder
-    from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder
-    from model.net.generator import FoldingGenerator
-
-    part = PartPoseEncoder(cfg.part_encoder)
-    counts = {
-        "local_encoder": count_parameters(PointNet2LocalEncoder(cfg.local_encoder)),
-        "decoder": count_parameters(PoseDecoder(cfg.decoder)),
-        "part_encoder": count_parameters(part),
-        "part_pointnet2": count_parameters(part.part_net),
-        "global_pointnet": count_parameters(part.global_net),
-        "generator": count_parameters(FoldingGenerator(cfg.generator)),
-    }
-    counts["total"] = sum(counts[k] for k in ("local_encoder", "decoder", "part_encoder", "generator"))
-    counts["garment_codes"] = n_vertices * cfg.code_dim + cfg.code_dim
-    return counts

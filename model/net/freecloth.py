@@ -43,7 +43,8 @@ from torch import Tensor, nn
 
 from model.net import ops
 from model.net.condition import FLIP_SWAP, condition_rows, flip_condition, gather_condition, select_topology
-from model.net.config import ModelConfig, count_parameters
+from model.net.config import ModelConfig
+from model.net.counts import module_counts
 from model.net.decoder import PoseDecoder
 from model.net.encoders import PartPoseEncoder, PointNet2LocalEncoder
 from model.net.generator import FoldingGenerator
@@ -229,18 +230,10 @@ class FreeCloth(nn.Module):
         }
 
     def parameter_counts(self) -> dict[str, int]:
-        """Scalar parameters per module: local_encoder, decoder, part_encoder, generator, garment_codes, and total
-        (all of them, codes included) / networks (the four modules, the paper's 10.83 M at SMPL-X sizes)."""
-        counts = {
-            "local_encoder": count_parameters(self.local_encoder),
-            "decoder": count_parameters(self.decoder),
-            "part_encoder": count_parameters(self.part_encoder) if self.part_encoder is not None else 0,
-            "generator": count_parameters(self.generator) if self.generator is not None else 0,
-            "garment_codes": self.local_codes.numel() + self.global_code.numel(),
-        }
-        counts["networks"] = sum(counts[k] for k in ("local_encoder", "decoder", "part_encoder", "generator"))
-        counts["total"] = counts["networks"] + counts["garment_codes"]
-        return counts
+        """Scalar parameters per module of this model, by `model.net.counts`' rule (its keys: the four modules,
+        networks = the paper's 10.83 M at SMPL-X sizes, garment_codes, total = networks + garment_codes)."""
+        n_codes = self.local_codes.numel() + self.global_code.numel()
+        return module_counts(self.local_encoder, self.decoder, self.part_encoder, self.generator, n_codes)
 
     def interpolated_local_codes(self) -> Tensor:
         """The local garment codes z_i^g interpolated at the deformed points: (N_d, code_dim) (differentiable)."""
