@@ -112,6 +112,13 @@ def test_model_imports_nothing_from_the_engine() -> None:
         assert "pipeline.engine" not in p.read_text(), f"{p.relative_to(ROOT)} names pipeline.engine"
 
 
+def test_the_network_imports_no_training_or_evaluation() -> None:
+    """model/net is the model's lowest room: training (model/train) and evaluation (model/eval) stand on it."""
+    for p in (ROOT / "model" / "net").rglob("*.py"):
+        bad = {m for m in _imports(p) if m.startswith(("model.train", "model.eval", "model.export"))}
+        assert not bad, f"{p.relative_to(ROOT)} imports {bad}"
+
+
 # The ground floor: what every room stands on imports no room (only the stdlib, these and third-party libraries).
 GROUND_FLOOR = ("errors.py", "io.py", "progress.py")
 

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from pipeline.body.parts import LEG_PARTS
 from pipeline.errors import ArtifactError
+from pipeline.io import load_npz
 
 __all__ = ["BRANCH_NAMES", "DEFORMED", "GENERATED", "POOL_KEYS", "SUBJECT_KEYS", "UNCLOTHED", "SubjectConstants"]
 
@@ -102,10 +103,8 @@ class SubjectConstants:
     @classmethod
     def load(cls, shards_dir: Path | str) -> SubjectConstants:
         """Read ``<shards_dir>/subject.npz``."""
-        from model.train.data import load_subject_constants
-
         path = Path(shards_dir) / "subject.npz"
-        return cls.from_arrays(load_subject_constants(shards_dir), source=str(path))
+        return cls.from_arrays(load_npz(path), source=str(path))
 
     def check(self, source: str = "subject arrays") -> None:
         """Consistency of shapes and index ranges; `ArtifactError` naming `source` and the field."""
