@@ -154,9 +154,16 @@ def test_params_and_labels_are_leaves() -> None:
 
 
 def test_sources_import_no_stage_and_no_dag() -> None:
+    """Sources know no stage: they import nothing of stages/, dag.py or the engine, and none of their functions takes
+    a stage's context (the stages hand them plain arguments: params, paths, a parallel map)."""
     for p in (ROOT / "pipeline" / "sources").rglob("*.py"):
-        bad = {m for m in _imports(p) if m.startswith(("pipeline.stages", "pipeline.dag"))}
+        bad = {m for m in _imports(p) if m.startswith(("pipeline.stages", "pipeline.dag", "pipeline.engine"))}
         assert not bad, f"{p.relative_to(ROOT)} imports {bad}"
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                args = [*node.args.posonlyargs, *node.args.args, *node.args.kwonlyargs]
+                ctx = [a.arg for a in args if a.arg == "ctx" or "StageContext" in ast.unparse(a.annotation or a)]
+                assert not ctx, f"{p.relative_to(ROOT)}:{node.lineno} {node.name} takes a stage context {ctx}"
 
 
 def _source_name_tests(path: Path) -> list[int]:

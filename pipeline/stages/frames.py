@@ -106,9 +106,10 @@ def run_demo_frames(ctx: StageContext) -> dict[str, Any]:
     sim: dict[str, Any] = {}
     try:
         if garment.mode == "simulated":  # cloth simulated through the sequences (pipeline.sources.demo.sim_stage)
-            from pipeline.sources.demo.sim_stage import simulated_frames
+            from pipeline.sources.demo.sim_stage import checkpoint_dir, simulated_frames
 
-            frames, sim = simulated_frames(ctx, state, jobs, records)
+            ck = checkpoint_dir(ctx.cache.root, p, ctx.stage.version, ctx.inputs["body"].key)
+            frames, sim = simulated_frames(p, ctx.cache.root, ck, state, jobs, records, ctx.map)
             results = [_packed(fid_, arrays, sheet_ids) for fid_, arrays in frames]
         else:
             from pipeline.sources.demo.clearance import load_kernels

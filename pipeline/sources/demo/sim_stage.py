@@ -1,5 +1,6 @@
-"""The `frames` stage for simulated garments: drape once, simulate every pose sequence in order (one sequence per
-worker: warp's CPU kernels use one thread), check every kept frame's quality, then scan the frames in parallel.
+"""The frames of simulated garments: drape once, simulate every pose sequence in order (one sequence per worker:
+warp's CPU kernels use one thread), check every kept frame's quality, then scan the frames in parallel. The frames
+stage (``pipeline.stages.frames``) calls `simulated_frames` with plain arguments: this module knows no stage.
 
 Each sequence starts from the same draped state at the rest pose, so sequences are independent (each has its own
 blend / warm-up before its first kept frame) and run in parallel; inside a sequence frames are simulated in order.
@@ -13,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -102,28 +103,28 @@ def _scan_job(job: tuple[int, np.ndarray, int, np.ndarray]) -> tuple[int, dict[s
     return fid, arrays
 
 
-def _checkpoint_dir(ctx: Any) -> Path:
-    """``<cache>/sim-checkpoints/<key>``: the key covers what the simulation depends on (not the quality bounds, so a
-    run that failed its checks resumes after the bounds are changed)."""
-    p = ctx.params
-    garment = p.garment.model_dump(mode="json")  # the dump the key was made of when this field was a dict
+def checkpoint_dir(cache_root: Path, params: Any, stage_version: str, body_key: str) -> Path:
+    """``<cache_root>/sim-checkpoints/<key>``: the key covers what the simulation depends on (`params`: the frames
+    stage's garment and pose sequences; its version; the body artifact's key), not the quality bounds, so a run that
+    failed its checks resumes after the bounds are changed."""
+    garment = params.garment.model_dump(mode="json")  # the dump the key was made of when this field was a dict
     if "sim" in garment:
         garment["sim"] = {k: v for k, v in garment["sim"].items() if k != "checks"}
     key = hashlib.sha256(
         canonical_json(
             {
                 "sim": SIM_VERSION,
-                "stage": ctx.stage.version,
-                "body": ctx.inputs["body"].key,
+                "stage": stage_version,
+                "body": body_key,
                 "garment": garment,
-                "sequences": [s.model_dump(mode="json") for s in p.frames.sequences],
+                "sequences": [s.model_dump(mode="json") for s in params.frames.sequences],
             }
         ).encode()
     ).hexdigest()
-    return Path(ctx.cache.root) / "sim-checkpoints" / key[:32]
+    return Path(cache_root) / "sim-checkpoints" / key[:32]
 
 
-def _drape_state(ctx: Any, model: Any, body: Mapping[str, np.ndarray], garment: Any, ck: Path) -> dict[str, Any]:
+def _drape_state(model: Any, body: Mapping[str, np.ndarray], garment: Any, ck: Path) -> dict[str, Any]:
     """The rest shape, the rest-pose body and the draped cloth state (checkpointed like the sequences)."""
     from pipeline.sources.demo.rig import garment_rig
 
@@ -150,30 +151,43 @@ def _drape_state(ctx: Any, model: Any, body: Mapping[str, np.ndarray], garment: 
     }
 
 
+# An ordered parallel map with progress, `StageContext.map`'s signature: (fn, items, initializer, initargs, labels=)
+ParallelMap = Callable[..., list[Any]]
+
+
 def simulated_frames(
-    ctx: Any, state: dict[str, Any], jobs: Sequence[tuple[int, np.ndarray, int]], records: Sequence[dict[str, Any]]
+    params: Any,
+    cache_root: Path,
+    checkpoints: Path,
+    state: dict[str, Any],
+    jobs: Sequence[tuple[int, np.ndarray, int]],
+    records: Sequence[dict[str, Any]],
+    parallel_map: ParallelMap,
 ) -> tuple[list[tuple[int, dict[str, np.ndarray]]], dict[str, Any]]:
-    """The frames of a simulated-garment subject. state: the procedural path's worker state (model, body, garment,
-    n_scan, scan); jobs: (frame id, pose, seed) in frame order; records: the index records (sequence, index).
+    """The frames of a simulated-garment subject. params: the frames stage's params (garment, frames.sequences);
+    cache_root: warp's kernel cache lives under it; checkpoints: the folder of the finished sequences
+    (`checkpoint_dir`), removed at the end; state: the procedural path's worker state (model, body, garment, n_scan,
+    scan); jobs: (frame id, pose, seed) in frame order; records: the index records (sequence, index); parallel_map:
+    runs the sequences and then the scans over the workers, reporting progress (the frames stage passes its own).
 
     Returns ([(frame id, arrays)], {"records": {frame id: {quality...}}, "stats": {...}}) and raises FreeclothError
     naming the first frame whose quality is out of bounds.
     """
-    p = ctx.params
-    configure_warp_cache(ctx.cache.root)
+    p = params
+    configure_warp_cache(cache_root)
     garment = state["garment"]
-    ck = _checkpoint_dir(ctx)
+    ck = checkpoints
     ck.mkdir(parents=True, exist_ok=True)
     t_wall = time.perf_counter()
-    base = _drape_state(ctx, state["model"], state["body"], garment, ck)
+    base = _drape_state(state["model"], state["body"], garment, ck)
     by_seq: dict[str, list[int]] = {}
     for r in records:
         by_seq.setdefault(r["sequence"], []).append(r["id"])
     poses = {fid: pose for fid, pose, _ in jobs}
     sequences = [(s.kind, np.stack([poses[f] for f in by_seq[s.name]])) for s in p.frames.sequences]
-    sim_state = {**state, **base, "sequences": sequences, "checkpoints": ck, "cache_root": str(ctx.cache.root)}
+    sim_state = {**state, **base, "sequences": sequences, "checkpoints": ck, "cache_root": str(cache_root)}
     labels = [f"sequence {s.name}" for s in p.frames.sequences]
-    results = ctx.map(_sequence_job, list(range(len(sequences))), _init, (sim_state,), labels=labels)
+    results = parallel_map(_sequence_job, list(range(len(sequences))), _init, (sim_state,), labels=labels)
     t_sim = time.perf_counter() - t_wall
 
     rest: ClothRest = base["rest"]
@@ -198,7 +212,7 @@ def simulated_frames(
             check_quality(q, garment.sim.checks, f"frames: frame {fid} (sequence {s.name}, #{k})")
             quality[fid] = q
     scan_jobs = [(fid, pose, seed, garment_at[fid]) for fid, pose, seed in jobs]
-    frames = ctx.map(_scan_job, scan_jobs, _init, (sim_state,), labels=[f"frame {j[0]}" for j in jobs])
+    frames = parallel_map(_scan_job, scan_jobs, _init, (sim_state,), labels=[f"frame {j[0]}" for j in jobs])
     cpu = sum(r["cpu_s"] for r in results)
     drive_frames = sum(r["drive_frames"] for r in results)
     stats = _stats(quality, results, base, rest, garment, cpu, drive_frames, t_sim)
