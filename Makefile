@@ -61,7 +61,8 @@ bench: install
 	$(BIN)/python benchmarks/timings.py
 	$(BIN)/python benchmarks/startup.py
 
-fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds, sim-longdress (CPU, ~2 h 20 min)
+fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds: sim-longdress, sim-skirt, demo-longdress
+# (CPU: about 2 h per subject on 2 cores, first builds included), then sim-longdress with equal outputs (~30 min)
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml --settled
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu_equal.yaml
 

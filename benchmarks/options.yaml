@@ -1,5 +1,6 @@
 # The named options of the `ours` preset against the official choices and the legacy condition points
-# (benchmarks/fidelity.py --config benchmarks/options.yaml): the same budget as fidelity.yaml, on demo-skirt, 3 seeds.
+# (benchmarks/fidelity.py --config benchmarks/options.yaml): demo-skirt, tiny widths, batch 8 (the batch the
+# generator's BatchNorm needs; the table was first measured at batch 2), 40 steps, 3 seeds.
 #   ours        the tiny preset as is (the pre-issue-11 options: mirror-swap flip, vertex / artifact normals,
 #               replicated unclothed normals; the pool of area-uniform condition sets)
 #   posed-x     the official flip (negate x of the posed condition only, no left/right swap)
@@ -8,8 +9,8 @@
 #   official-options  all four official model options (posed-x flip, face normals, predicted unclothed normals)
 preset: tiny
 train:
-  epochs: 100
-  batch_size: 2
+  epochs: 100000  # `steps` ends each run
+  batch_size: 8
   device: cpu
   checkpoint_every: 0
   log_every: 5
