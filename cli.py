@@ -30,8 +30,8 @@ class HelpGroup(TyperGroup):
                 formatter.write_dl(rows)
 
 
-# Both settings go to every Typer: rich_markup_mode=None keeps rich out of --help (with HelpGroup's listing), and
-# max_content_width lets the help use a terminal up to 120 columns wide (click's default stops at 80).
+# PLAIN_HELP goes to every Typer: rich_markup_mode=None keeps rich out of --help (HelpGroup lists the commands);
+# max_content_width, set on the app and inherited by every command, lets the help use up to 120 columns (click: 80).
 PLAIN_HELP: dict[str, Any] = {"cls": HelpGroup, "rich_markup_mode": None}
 app = typer.Typer(
     name="freecloth",
