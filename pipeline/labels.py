@@ -33,6 +33,7 @@ LEG_PARTS: tuple[Part, ...] = (Part.UPPERLEG_L, Part.UPPERLEG_R, Part.LOWERLEG_L
 
 UNCLOTHED, DEFORMED, GENERATED = 0, 1, 2
 LABEL_NAMES = ("unclothed", "deformed", "generated")
+LABEL_RGB = ((240, 200, 40), (60, 110, 220), (70, 180, 80))  # the cut-map colours, paper: yellow / blue / green
 # The demo's ground-truth scan labels are the cut-map labels of what each scan point covers.
 LABEL_SKIN, LABEL_NEAR, LABEL_LOOSE = UNCLOTHED, DEFORMED, GENERATED
 NO_LABEL = 255

@@ -13,8 +13,8 @@ import numpy as np
 
 from pipeline.errors import ArtifactError, FreeclothError
 from pipeline.io import load_npz, read_json
-from pipeline.stages.cutmap import LABEL_COLORS, LABEL_NAMES
-from pipeline.stages.frames import frame_path
+from pipeline.labels import LABEL_NAMES, LABEL_RGB
+from pipeline.sources.frames_contract import frame_path
 from pipeline.stages.shards_format import (
     SCHEMA_VERSION,
     check_schema,
@@ -39,6 +39,8 @@ __all__ = [
     "source_camera",
     "values_of",
 ]
+
+LABEL_COLORS = np.array(LABEL_RGB, dtype=np.uint8)  # (3, 3) RGB per cut-map label, as the cut-map PNGs draw them
 
 
 def gt_scan_mesh_loader(shards: Path) -> Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None:

@@ -112,6 +112,32 @@ def test_model_imports_nothing_from_the_engine() -> None:
         assert "pipeline.engine" not in p.read_text(), f"{p.relative_to(ROOT)} names pipeline.engine"
 
 
+def _module_file(name: str) -> Path | None:
+    base = ROOT.joinpath(*name.split("."))
+    for cand in (base.with_suffix(".py"), base / "__init__.py"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def test_the_models_preprocessing_surface_reaches_no_engine_even_indirectly() -> None:
+    """What the model may import of preprocessing, followed through every project import it makes (packages'
+    ``__init__`` included), never loads the cache engine."""
+    seen: set[str] = set()
+    todo = sorted(MODEL_MAY_IMPORT)
+    while todo:
+        name = todo.pop()
+        parts = name.split(".")
+        for i in range(1, len(parts) + 1):  # a module's packages are imported first
+            mod = ".".join(parts[:i])
+            if mod in seen or _module_file(mod) is None:
+                continue
+            seen.add(mod)
+            assert not mod.startswith("pipeline.engine"), f"the model's surface reaches {mod} (via {name})"
+            todo.extend(m for m in _imports(_module_file(mod)) if m.split(".")[0] in ("pipeline", "model"))  # type: ignore[arg-type]
+    assert "pipeline.readers" in seen
+
+
 def test_the_network_imports_no_training_or_evaluation() -> None:
     """model/net is the model's lowest room: training (model/train) and evaluation (model/eval) stand on it."""
     for p in (ROOT / "model" / "net").rglob("*.py"):

@@ -5,6 +5,7 @@ yields, in this order and these dtypes. The stages read only these; a new source
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -26,6 +27,11 @@ FRAME_ARRAYS: dict[str, tuple[str, str]] = {
     "clearance": ("float32", "(1,)"),
 }
 FRAME_KEYS: tuple[str, ...] = tuple(FRAME_ARRAYS)
+
+
+def frame_path(art_path: Path, frame_id: int) -> Path:
+    """Where frame `frame_id` of a `frames` artifact at `art_path` lies."""
+    return art_path / "frames" / f"{frame_id:04d}.npz"
 
 
 def contract_frame(arrays: Mapping[str, Any], extra: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:

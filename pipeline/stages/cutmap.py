@@ -28,11 +28,11 @@ from pipeline.body.parts import UNCLOTHED_PARTS
 from pipeline.engine.cache import StageContext
 from pipeline.errors import FreeclothError
 from pipeline.io import save_npz, save_png
-from pipeline.labels import DEFORMED, GENERATED, LABEL_NAMES, NO_LABEL, UNCLOTHED
+from pipeline.labels import DEFORMED, GENERATED, LABEL_NAMES, LABEL_RGB, NO_LABEL, UNCLOTHED
 from pipeline.params import CutmapParams
 
 NO_POINT = NO_LABEL  # UV label image value of pixels without a body point
-LABEL_COLORS = np.array([[240, 200, 40], [60, 110, 220], [70, 180, 80]], dtype=np.uint8)  # paper: yellow/blue/green
+LABEL_COLORS = np.array(LABEL_RGB, dtype=np.uint8)
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -10,12 +10,9 @@ import numpy as np
 
 from pipeline.engine.cache import Artifact, StageContext
 from pipeline.io import atomic_write_bytes, load_npz, npz_bytes, read_json, save_npz, save_png, write_json
+from pipeline.sources.frames_contract import frame_path
 
 # ---------------------------------------------------------------------------------------------------------- frames
-
-
-def frame_path(art_path: Path, frame_id: int) -> Path:
-    return art_path / "frames" / f"{frame_id:04d}.npz"
 
 
 def frames_index(art: Artifact) -> dict[str, Any]:
