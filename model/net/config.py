@@ -207,8 +207,9 @@ class ModelConfig:
     @classmethod
     def ours(cls) -> ModelConfig:
         """The official sizes with this project's options (`model.train.presets` prints how they differ)."""
-        # Measured on demo-skirt (benchmarks/options.yaml, 3 seeds): the official flip beat mirror-swap on NML, and
-        # these three normals options together beat the official ones on NML; nothing else beyond the seed spread.
+        # Chosen on demo-skirt at batch 2 (benchmarks/options.yaml, 3 seeds): the official flip beat mirror-swap on NML
+        # and these three normals options beat the official ones. Rerun at batch 8 (40 steps) neither gap exceeds the
+        # seed spread (README "Presets"): kept until a longer batch-8 run decides.
         return cls(
             name="ours", condition_normals="vertex", body_normals="artifact", unclothed_normals="body"
         ).validate()
