@@ -290,14 +290,14 @@ def _train(
         return train(cfg, shards_dir, run_dir, resume=resume, console=console, subject=subject_id)
     except ArtifactError as e:
         if main and (marked or not resume):
-            drop_if_unused(run_dir, created, before)
+            drop_if_unused(run_dir, created, before, marked)
         if str(shards_dir) not in str(e):
             raise
         fix = f"rebuild the shards: freecloth preprocess subject {subject_id} --force shards"
         raise ArtifactError(f"{error_text(e)}; {fix}") from None
     except BaseException as e:
         if main and (marked or not resume):
-            drop_if_unused(run_dir, created, before)
+            drop_if_unused(run_dir, created, before, marked)
         if isinstance(e, KeyboardInterrupt):
             again = f"freecloth train {subject_id} --preset {preset} --run-dir {run_dir}"
             if ckpt_path.is_file():
@@ -376,10 +376,11 @@ def claim_run_dir(run_dir: Path, subject: str, run_name: str) -> tuple[bool, boo
     return created, True
 
 
-def drop_if_unused(run_dir: Path, created: bool, before: set[str]) -> None:
+def drop_if_unused(run_dir: Path, created: bool, before: set[str], marked: bool) -> None:
     """Undo `claim_run_dir` after a run that failed before its first checkpoint: the run files this command wrote (not
-    in `before`, the names present when it started; a config and metrics of no checkpoint resume nothing), its marker
-    when no run file is left, and the folder when this command created it and it is empty now."""
+    in `before`, the names present when it started; a config and metrics of no checkpoint resume nothing), the marker
+    when this command wrote it (`marked`) and no run file is left, and the folder when this command created it and it
+    is empty now."""
     import contextlib
 
     if (run_dir / CHECKPOINT).exists():
@@ -387,7 +388,7 @@ def drop_if_unused(run_dir: Path, created: bool, before: set[str]) -> None:
     for name in RUN_FILES:
         if name not in before:
             (run_dir / name).unlink(missing_ok=True)
-    if not any((run_dir / f).exists() for f in RUN_FILES):
+    if marked and not any((run_dir / f).exists() for f in RUN_FILES):
         (run_dir / RUN_MARKER).unlink(missing_ok=True)
     if created:
         with contextlib.suppress(OSError):  # not empty: something not ours appeared, kept
