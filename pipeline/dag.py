@@ -32,7 +32,7 @@ from pipeline.subject import Subject
 
 
 class _P(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 
 class BodyStageParams(_P):

@@ -27,7 +27,7 @@ from pipeline.labels import LEG_PARTS, Part
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 
 SEED_MAX = 2**32 - 1  # numpy's SeedSequence takes no negative seed; one range for every seed freecloth reads
