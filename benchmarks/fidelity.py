@@ -28,10 +28,15 @@ This script reports whatever direction the curves give. Other variant sets (the 
 
 Run:   .venv/bin/python benchmarks/fidelity.py [--config benchmarks/fidelity.yaml] [--subjects S ...] [--seeds 0 1 2]
                                                 [--curve 30 75 150 ...] [--frames N] [--out DIR] [--threads 1]
-                                                [--fresh]
+                                                [--settled] [--train-split] [--report STEM] [--fresh]
   or:  make fidelity
-Writes <out>/fidelity.md, <out>/fidelity.json and <out>/<subject>.png (default <cache>/runs/<config name>; cache =
-$FREECLOTH_CACHE or ~/.cache/freecloth), each run's eval-test-step<N>/ directories (metrics, pictures).
+`--train-split` also evaluates every run at the last curve step on its training split (the same evaluation on the
+first N training frames): the generalisation gap of each variant. Each training sitting records the commit it ran
+from (`budget.json`), and the report lists them.
+
+Writes <out>/fidelity.md, <out>/fidelity.json (`--report` renames both) and <out>/<subject>.png (default
+<cache>/runs/<config name>; cache = $FREECLOTH_CACHE or ~/.cache/freecloth), each run's eval-<split>-step<N>/
+directories (metrics, pictures).
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ import json
 import math
 import os
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -134,10 +140,14 @@ def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: 
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     budget_path = run_dir / "budget.json"
     budget = read_json(budget_path) if resume and budget_path.is_file() else {"train_cpu_s": 0.0, "train_wall_s": 0.0}
+    start = int(budget.get("step", 0)) if resume else 0
+    # a run begun before sittings were recorded: its earlier steps' code is unknown, and said so
+    earlier = budget.get("sittings") or ([{"code": "unrecorded", "from": 0, "to": start}] if start else [])
     budget = {
         "train_cpu_s": budget["train_cpu_s"] + cpu,
         "train_wall_s": budget["train_wall_s"] + wall,
         "step": res.step,
+        "sittings": [*earlier, {"code": code_version(), "from": start, "to": res.step}],
     }
     write_json(budget_path, budget)
     return {"step": res.step, "reused": False, "cpu_s": cpu, "wall_s": wall, "last_loss": res.losses[-1]}
@@ -147,6 +157,20 @@ def _ours(name: str) -> bool:
     """A name that `train` (its run files and marker) or this benchmark (budget, evaluations, checks) writes."""
     files = {"config.json", "metrics.jsonl", CHECKPOINT, ".freecloth-run.json", "budget.json"}
     return name in files or name.startswith(("eval-", "settled-step", "train-eval-step"))
+
+
+def code_version() -> str:
+    """The commit this benchmark runs from (short hash, ``+dirty`` when tracked files differ from it), or
+    "unknown" outside a git checkout: recorded per training sitting, so a run resumed across code changes says so."""
+
+    def git(*cmd: str) -> str:
+        out = subprocess.run(["git", "-C", str(HERE.parent), *cmd], capture_output=True, text=True, check=False)
+        return out.stdout.strip() if out.returncode == 0 else ""
+
+    head = git("rev-parse", "--short=12", "HEAD")
+    if not head:
+        return "unknown"
+    return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def stamp_of(*parts: Any) -> str:
@@ -363,6 +387,13 @@ def _args() -> argparse.Namespace:
         action="store_true",
         help="also evaluate every run at every curve step with its BatchNorm statistics settled on its training frames",
     )
+    ap.add_argument(
+        "--train-split",
+        action="store_true",
+        help="also evaluate every run at the last curve step on the first N frames of its training split "
+        "(the generalisation gap: train vs test metrics per variant)",
+    )
+    ap.add_argument("--report", default="fidelity", help="report file stem in --out (default fidelity: .md, .json)")
     ap.add_argument("--fresh", action="store_true", help="retrain even if a run of the same config exists")
     return ap.parse_args()
 
@@ -400,6 +431,7 @@ def main() -> int:
     cpu_now = 0.0
     rows: list[dict[str, Any]] = []
     settled_rows: list[dict[str, Any]] = []
+    train_rows: list[dict[str, Any]] = []
     gaps: list[dict[str, Any]] = []
     shards = {subject: shards_of(subject, cache) for subject in subjects}
     jobs = [(subject, variant, seed) for subject in subjects for variant in variants for seed in seeds]
@@ -433,6 +465,11 @@ def main() -> int:
                 cpu_now += cpu
                 if sres is not None:
                     settled_rows.append({**rows[-1], "summary": {p: summary(sres, p) for p in protocol_names(sres)}})
+            if args.train_split and step == curve[-1]:
+                tstamp = stamp_of(cfg.model_dump(mode="json"), str(shards[subject]), "train", frames, ev, step)
+                tres, cpu = evaluate_at(run_dir, step, "train", frames, ev, args.threads, tstamp)
+                cpu_now += cpu
+                train_rows.append({**rows[-1], "summary": {p: summary(tres, p) for p in protocol_names(tres)}})
             if not cfg.deform_only:  # at every step: a sitting that ends early still has the check at its last one
                 gap, cpu = gap_at(run_dir, step, stamp_of(cfg.model_dump(mode="json"), step))
                 cpu_now += cpu
@@ -452,7 +489,7 @@ def main() -> int:
         context = {
             "args": args, "spec": spec, "subjects": subjects, "variants": variants, "seeds": seeds, "curve": curve,
             "rule": rule, "split": split, "t0": t0, "cpu_now": cpu_now, "load_start": load_start, "out": out,
-            "settled": settled_rows,
+            "settled": settled_rows, "train_split": train_rows,
         }  # fmt: skip
         write_report(rows, gaps, runs, step, context)
     return 0
@@ -496,6 +533,31 @@ def write_report(
         if settled
         else []
     )
+    on_train = [r for r in c.get("train_split", []) if r["step"] == done]
+    train_md = (
+        [
+            f"## At step {done} on the training split (not the official protocol's split)",
+            "",
+            f"The same evaluation on the first {len(on_train[0]['frames'])} frames of each run's training split; "
+            "against the test table above, the generalisation gap of each variant:",
+            "",
+            table(aggregate(on_train, variants), variants),
+        ]
+        if on_train
+        else []
+    )
+    codes = sorted(
+        {s["code"] for r in runs for s in r.get("sittings", [])}
+        | {"unrecorded" for r in runs if r.get("step") and not r.get("sittings")}
+    )
+    unrecorded = sum(
+        1
+        for r in runs
+        if "unrecorded" in {s["code"] for s in r.get("sittings", [])} or (r.get("step") and not r.get("sittings"))
+    )
+    code_line = f"Code versions the runs were trained with: {', '.join(codes) or 'none recorded'}" + (
+        f" ({unrecorded} runs began before the version was recorded)." if unrecorded else "."
+    )
     batch = run_config(spec, c["subjects"][0], variants[0], 0).batch_size
     status = "finished" if done == curve[-1] else f"in progress: curve done to step {done} of {curve[-1]}"
     text = "\n".join(
@@ -507,7 +569,7 @@ def write_report(
             f"{args.threads}; training CPU over all sittings {train_cpu:.0f} s ({train_cpu / 3600:.2f} h) over "
             f"{len(runs)} runs; this sitting {total:.0f} s wall, {c['cpu_now']:.0f} s CPU; load average (1/5/15 min) "
             f"{load_start[0]:.2f}/{load_start[1]:.2f}/{load_start[2]:.2f} at the start, "
-            f"{load_end[0]:.2f}/{load_end[1]:.2f}/{load_end[2]:.2f} now, on {os.cpu_count()} cores.",
+            f"{load_end[0]:.2f}/{load_end[1]:.2f}/{load_end[2]:.2f} now, on {os.cpu_count()} cores. {code_line}",
             "",
             "Units: MSE 1e-2, CD 1e-4 m², NML 1e-1 (official: L1/3, paper: ‖·‖₁); 'loose' = cut-map region 2 vs GT "
             "scan label 2. Lower is better everywhere. mean ± sample std over the seeds; 'exceeds spread' = "
@@ -522,24 +584,25 @@ def write_report(
             "",
             curves_md,
             *settled_md,
+            *train_md,
             "## Train mode vs eval mode (two batches of training frames, symmetric squared CD)",
             "",
             *(gap_lines or ["- (no run with a generator)"]),
             "",
         ]
     )
-    atomic_write_text(out / "fidelity.md", text)
+    atomic_write_text(out / f"{args.report}.md", text)
     write_json(
-        out / "fidelity.json",
+        out / f"{args.report}.json",
         {
             "config": str(args.config), "spec": spec, "seeds": seeds, "curve": curve, "done": done, "rule": rule,
             "total_s": total, "train_cpu_s": train_cpu, "loadavg_start": list(load_start),
             "loadavg_end": list(load_end), "rows": rows, "aggregate": agg, "gaps": gaps, "runs": runs,
-            "settled": settled,
+            "settled": settled, "train_split": on_train,
         },
     )  # fmt: skip
     print(text, flush=True)
-    print(f"wrote {out / 'fidelity.md'}, {', '.join(str(p) for p in pngs)}", flush=True)
+    print(f"wrote {out / (args.report + '.md')}, {', '.join(str(p) for p in pngs)}", flush=True)
 
 
 if __name__ == "__main__":
