@@ -32,6 +32,7 @@ from pipeline.subject import Subject
 
 
 class _P(BaseModel):
+    # defer_build: a schema is built on first use, so a warm run pays only for the models it validates (~70 ms)
     model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 

@@ -27,6 +27,7 @@ from pipeline.labels import LEG_PARTS, Part
 
 
 class Strict(BaseModel):
+    # defer_build: a schema is built on first use, so a warm run pays only for the models it validates (~70 ms)
     model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 
