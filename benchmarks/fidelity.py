@@ -136,8 +136,21 @@ def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: 
     from rich.console import Console
 
     c0, w0 = time.process_time(), time.perf_counter()
-    res = train(cfg, shards, run_dir, resume=resume, console=Console(stderr=True), subject=subject, stop_after=step)
+    try:
+        res = train(cfg, shards, run_dir, resume=resume, console=Console(stderr=True), subject=subject, stop_after=step)
+    except KeyboardInterrupt:  # Ctrl-C / SIGTERM: train checkpointed at the step boundary; count what it spent
+        if (run_dir / CHECKPOINT).is_file():
+            at = int(load_checkpoint(run_dir / CHECKPOINT)["step"])
+            add_budget(run_dir, resume, time.process_time() - c0, time.perf_counter() - w0, at)
+        raise
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    add_budget(run_dir, resume, cpu, wall, res.step)
+    return {"step": res.step, "reused": False, "cpu_s": cpu, "wall_s": wall, "last_loss": res.losses[-1]}
+
+
+def add_budget(run_dir: Path, resume: bool, cpu: float, wall: float, step: int) -> None:
+    """Add one training sitting (its CPU and wall seconds, the steps it covered, the code it ran) to
+    ``budget.json``."""
     budget_path = run_dir / "budget.json"
     budget = read_json(budget_path) if resume and budget_path.is_file() else {"train_cpu_s": 0.0, "train_wall_s": 0.0}
     start = int(budget.get("step", 0)) if resume else 0
@@ -146,11 +159,10 @@ def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: 
     budget = {
         "train_cpu_s": budget["train_cpu_s"] + cpu,
         "train_wall_s": budget["train_wall_s"] + wall,
-        "step": res.step,
-        "sittings": [*earlier, {"code": code_version(), "from": start, "to": res.step}],
+        "step": step,
+        "sittings": [*earlier, {"code": code_version(), "from": start, "to": step}],
     }
     write_json(budget_path, budget)
-    return {"step": res.step, "reused": False, "cpu_s": cpu, "wall_s": wall, "last_loss": res.losses[-1]}
 
 
 def _ours(name: str) -> bool:
@@ -611,3 +623,6 @@ if __name__ == "__main__":
     except FreeclothError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted: checkpoints and evaluations so far are kept; the same command resumes", file=sys.stderr)
+        sys.exit(130)
