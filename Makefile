@@ -62,9 +62,11 @@ bench: install
 	$(BIN)/python benchmarks/startup.py
 
 fidelity: install  ## hybrid vs deform-only learning curves at batch 8, 3 seeds: sim-longdress, sim-skirt, demo-longdress
-# (CPU: about 2 h per subject on 2 cores, first builds included), then sim-longdress with equal outputs (~30 min)
+# (CPU: about 2 h per subject on 2 cores, first builds included), then both sim subjects with equal outputs (~1 h),
+# then the training-frame evaluation of every run (the generalisation gap, ~10 min)
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml --settled
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu_equal.yaml
+	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity_cpu.yaml --train-split --report fidelity-train-split
 
 fidelity-full: install  ## the same at the paper's N_g on sim-longdress, sim-skirt, demo-longdress (CPU: many hours)
 	$(BIN)/python benchmarks/fidelity.py --config benchmarks/fidelity.yaml
