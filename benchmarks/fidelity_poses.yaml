@@ -1,5 +1,5 @@
 # Issue 21 §3: fidelity_cpu.yaml (tiny, batch 8, N_g 4,096, 3 seeds, the same evaluation) on sim-longdress-poses,
-# sim-longdress with 100 training frames instead of 52 (48 more random poses; the same 12 test frames). Same steps,
+# sim-longdress with 86 training frames instead of 52 (34 more random poses; the same 12 test frames). Same steps,
 # so the same frame visits: if the hybrid's distance deficit on unseen poses comes from too few training poses, it
 # shrinks here against fidelity_cpu's sim-longdress at 75 and 150 steps.
 # Run: benchmarks/fidelity.py --config benchmarks/fidelity_poses.yaml --train-split

@@ -1,8 +1,10 @@
-# sim-longdress with 48 more random training poses (issue 21 §3: does the hybrid's generalisation gap shrink with
+# sim-longdress with 34 more random training poses (issue 21 §3: does the hybrid's generalisation gap shrink with
 # more training poses?). The first four sequences are sim-longdress's, in the same order, so the 12 test frames are
-# the same poses simulated from the same history; the extra poses come after them. 100 training frames, 12 test.
+# the same poses simulated from the same history; the extra poses come after them. 86 training frames, 12 test.
+# (48 extra poses failed the explosion check at the 35th: cloth 0.635 m from the body > 0.6; each random frame has
+# its own seeded stream, so the first 34 are the same poses and passed.)
 id: sim-longdress-poses
-description: "sim-longdress with 100 training frames (48 more random poses)"
+description: "sim-longdress with 86 training frames (34 more random poses)"
 source: demo
 body:
   model: anny
@@ -20,7 +22,7 @@ frames:
     - {name: walk, kind: walk, frames: 36, split: train}
     - {name: random-a, kind: random, frames: 15, seed: 1, split: train}
     - {name: random-b, kind: random, frames: 12, seed: 2, split: test}
-    - {name: random-c, kind: random, frames: 48, seed: 3, split: train}
+    - {name: random-c, kind: random, frames: 34, seed: 3, split: train}
 stages:
   render: {resolution: 1024}
   segment: {backend: auto}
