@@ -34,7 +34,7 @@ Run:   .venv/bin/python benchmarks/fidelity.py [--config benchmarks/fidelity.yam
 first N training frames): the generalisation gap of each variant. Each training sitting records the commit it ran
 from (`budget.json`), and the report lists them.
 
-Writes <out>/fidelity.md, <out>/fidelity.json (`--report` renames both) and <out>/<subject>.png (default
+Writes <out>/fidelity.md, <out>/fidelity.json (`--report` renames all three) and <out>/<subject>.png (default
 <cache>/runs/<config name>; cache = $FREECLOTH_CACHE or ~/.cache/freecloth), each run's eval-<split>-step<N>/
 directories (metrics, pictures).
 """
@@ -523,7 +523,9 @@ def write_report(
     pngs = []
     for subject, panels in data.items():
         title = f"{subject}: {' vs '.join(variants)}, {len(seeds)} seeds, {proto} protocol"
-        pngs.append(curve_png(out / f"{subject}.png", title, panels))
+        # a partial report (--report) draws its own curves, never over the main report's
+        stem = subject if args.report == "fidelity" else f"{args.report}-{subject}"
+        pngs.append(curve_png(out / f"{stem}.png", title, panels))
     train_cpu = sum(float(r.get("train_cpu_s", 0.0)) for r in runs)
     gap_lines = [
         f"- {g['subject']} {g['variant']} seed {g['seed']} at step {g['step']}: CD train mode {fmt(g['cd_train'])} / "
