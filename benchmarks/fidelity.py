@@ -405,7 +405,11 @@ def _args() -> argparse.Namespace:
         help="also evaluate every run at the last curve step on the first N frames of its training split "
         "(the generalisation gap: train vs test metrics per variant)",
     )
-    ap.add_argument("--report", default="fidelity", help="report file stem in --out (default fidelity: .md, .json)")
+    ap.add_argument(
+        "--report",
+        default="fidelity",
+        help="report file stem in --out (default fidelity: .md, .json; others also prefix the PNGs)",
+    )
     ap.add_argument("--fresh", action="store_true", help="retrain even if a run of the same config exists")
     return ap.parse_args()
 
