@@ -140,8 +140,7 @@ def train_to(cfg: TrainConfig, shards: Path, run_dir: Path, subject: str, step: 
         res = train(cfg, shards, run_dir, resume=resume, console=Console(stderr=True), subject=subject, stop_after=step)
     except KeyboardInterrupt:  # Ctrl-C / SIGTERM: train checkpointed at the step boundary; count what it spent
         if (run_dir / CHECKPOINT).is_file():
-            at = int(load_checkpoint(run_dir / CHECKPOINT)["step"])
-            add_budget(run_dir, resume, time.process_time() - c0, time.perf_counter() - w0, at)
+            add_budget(run_dir, resume, time.process_time() - c0, time.perf_counter() - w0, checkpoint_step(run_dir))
         raise
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     add_budget(run_dir, resume, cpu, wall, res.step)
@@ -185,6 +184,11 @@ def code_version() -> str:
     return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
+def checkpoint_step(run_dir: Path) -> int:
+    """The global step of the run's checkpoint."""
+    return int(load_checkpoint(run_dir / CHECKPOINT)["step"])
+
+
 def stamp_of(*parts: Any) -> str:
     """A short hash of JSON-able parts (what an evaluation was made with)."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -199,7 +203,7 @@ def evaluate_at(
     stamp_path = out_dir / "stamp.json"
     if (out_dir / "metrics.json").is_file() and stamp_path.is_file() and read_json(stamp_path) == {"stamp": stamp}:
         return read_json(out_dir / "metrics.json"), 0.0
-    at = int(load_checkpoint(run_dir / CHECKPOINT)["step"])
+    at = checkpoint_step(run_dir)
     if at != step:
         raise FreeclothError(f"{run_dir}: checkpoint at step {at}, cannot evaluate step {step} (run with --fresh)")
     c0 = time.process_time()
@@ -219,7 +223,7 @@ def settled_at(
     stamp_path = out_dir / "stamp.json"
     if (out_dir / "metrics.json").is_file() and stamp_path.is_file() and read_json(stamp_path) == {"stamp": stamp}:
         return read_json(out_dir / "metrics.json"), 0.0
-    if int(load_checkpoint(run_dir / CHECKPOINT)["step"]) != step:
+    if checkpoint_step(run_dir) != step:
         return None, 0.0
     c0 = time.process_time()
     settled = run_dir / f"settled-step{step:06d}"
@@ -235,8 +239,8 @@ def gap_at(run_dir: Path, step: int, stamp: str) -> tuple[dict[str, Any] | None,
     path = run_dir / f"train-eval-step{step:06d}.json"
     if path.is_file() and read_json(path).get("stamp") == stamp:
         return read_json(path), 0.0
-    at = int(load_checkpoint(run_dir / CHECKPOINT)["step"])
-    if at != step:  # the run went past this step in an earlier sitting (before the check ran at every step)
+    # the run went past this step in an earlier sitting (before the check ran at every step)
+    if checkpoint_step(run_dir) != step:
         return None, 0.0
     c0 = time.process_time()
     gap = {**train_eval_gap(run_dir, batches=2), "stamp": stamp}
@@ -457,7 +461,8 @@ def main() -> int:
         for subject, variant, seed in jobs:
             cfg = run_config(spec, subject, variant, seed)
             run_dir = out / f"{subject}-{variant}-s{seed}"
-            stamp = stamp_of(cfg.model_dump(mode="json"), str(shards[subject]), split, frames, ev, step)
+            dump = cfg.model_dump(mode="json")
+            stamp = stamp_of(dump, str(shards[subject]), split, frames, ev, step)
             stamp_path = run_dir / f"eval-{split}-step{step:06d}" / "stamp.json"
             if not (stamp_path.is_file() and read_json(stamp_path) == {"stamp": stamp}):
                 log(t0, f"{subject} {variant} seed {seed}: training to step {step} (batch {cfg.batch_size})")
@@ -482,12 +487,12 @@ def main() -> int:
                 if sres is not None:
                     settled_rows.append({**rows[-1], "summary": {p: summary(sres, p) for p in protocol_names(sres)}})
             if args.train_split and step == curve[-1]:
-                tstamp = stamp_of(cfg.model_dump(mode="json"), str(shards[subject]), "train", frames, ev, step)
+                tstamp = stamp_of(dump, str(shards[subject]), "train", frames, ev, step)
                 tres, cpu = evaluate_at(run_dir, step, "train", frames, ev, args.threads, tstamp)
                 cpu_now += cpu
                 train_rows.append({**rows[-1], "summary": {p: summary(tres, p) for p in protocol_names(tres)}})
             if not cfg.deform_only:  # at every step: a sitting that ends early still has the check at its last one
-                gap, cpu = gap_at(run_dir, step, stamp_of(cfg.model_dump(mode="json"), step))
+                gap, cpu = gap_at(run_dir, step, stamp_of(dump, step))
                 cpu_now += cpu
                 if gap is not None:
                     gaps.append({"subject": subject, "variant": variant, "seed": seed, "step": step, **gap})
@@ -564,15 +569,12 @@ def write_report(
         if on_train
         else []
     )
-    codes = sorted(
-        {s["code"] for r in runs for s in r.get("sittings", [])}
-        | {"unrecorded" for r in runs if r.get("step") and not r.get("sittings")}
-    )
-    unrecorded = sum(
-        1
-        for r in runs
-        if "unrecorded" in {s["code"] for s in r.get("sittings", [])} or (r.get("step") and not r.get("sittings"))
-    )
+    # a run trained only before sittings were recorded has none: its code is "unrecorded" too
+    run_codes = [
+        {s["code"] for s in r.get("sittings") or ([{"code": "unrecorded"}] if r.get("step") else [])} for r in runs
+    ]
+    codes = sorted(set().union(*run_codes))
+    unrecorded = sum("unrecorded" in c for c in run_codes)
     code_line = f"Code versions the runs were trained with: {', '.join(codes) or 'none recorded'}" + (
         f" ({unrecorded} runs began before the version was recorded)." if unrecorded else "."
     )
